@@ -1,0 +1,72 @@
+"""Pytrees shared across the simulator: what a rollout returns and what a renderer consumes.
+
+These are the contracts between ``rollout`` (physics), ``render`` (cameras), the world
+(agents, LiDAR, GNSS-IMU) and the nuScenes exporter. Fields may be added; existing fields keep
+their name, shape and meaning. All poses follow :mod:`dcap_jax.geometry` (``T_a_b`` maps b -> a,
+vehicle frames x forward / y left / z up, cameras OpenCV).
+
+Leading dimensions: a single rollout has ``(T, ...)``; a batched rollout ``(N, T, ...)``.
+"""
+
+from __future__ import annotations
+
+import jax
+from flax import struct
+
+CAMERA_NAMES: tuple[str, ...] = (
+    "CAM_FRONT",
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+"""Camera order used by every ``(..., 6, ...)`` axis. Indices 0-2 sit on the cab, 3-5 on the trailer rear."""
+
+FRONT_CAM = 0
+REAR_CAM = 3
+TRACTOR_CAMS = (0, 1, 2)
+TRAILER_CAMS = (3, 4, 5)
+
+FRAME_RATE_HZ = 10.0
+
+
+@struct.dataclass
+class Trajectory:
+    """Ground truth of one rollout, sampled at 10 Hz. Shapes for one scenario with T frames.
+
+    Frames:
+      * ``tractor``: origin at the tractor rear-axle center on the ground (nuScenes ego convention).
+      * ``trailer``: origin at the trailer axle center on the ground.
+    """
+
+    time: jax.Array  # (T,) seconds since the start of the scenario
+    T_world_tractor: jax.Array  # (T, 4, 4)
+    T_world_trailer: jax.Array  # (T, 4, 4)
+    articulation: jax.Array  # (T,) rad, tractor yaw minus trailer yaw, wrapped to [-pi, pi)
+    hitch_rpy: jax.Array  # (T, 3) rad, trailer relative to tractor (roll, pitch, yaw) at the kingpin
+    tractor_velocity: jax.Array  # (T, 3) m/s, tractor-frame linear velocity
+    tractor_angular_velocity: jax.Array  # (T, 3) rad/s, tractor-frame angular velocity
+    trailer_velocity: jax.Array  # (T, 3) m/s, trailer-frame linear velocity
+    trailer_angular_velocity: jax.Array  # (T, 3) rad/s, trailer-frame angular velocity
+    T_world_cam: jax.Array  # (T, 6, 4, 4) OpenCV camera poses in the world
+    T_tractor_cam: jax.Array  # (T, 6, 4, 4) OpenCV camera poses in the tractor frame
+    T_front_rear: jax.Array  # (T, 4, 4) CAM_BACK in the CAM_FRONT frame: the dCAP target
+    maneuver: jax.Array  # (T,) int32 index into scenarios.MANEUVERS
+    jackknife: jax.Array  # (T,) bool, articulation beyond the model's jackknife threshold
+
+
+@struct.dataclass
+class CameraRig:
+    """Intrinsics and the fixed mounts of the six cameras.
+
+    ``T_tractor_cam[0:3]`` are the cab cameras (fixed in the tractor frame);
+    ``T_trailer_cam[3:6]`` are the trailer-rear cameras (fixed in the trailer frame). The other
+    entries of each array are unused and hold identity.
+    """
+
+    K: jax.Array  # (6, 3, 3) pinhole intrinsics at (height, width)
+    T_tractor_cam: jax.Array  # (6, 4, 4)
+    T_trailer_cam: jax.Array  # (6, 4, 4)
+    width: int = struct.field(pytree_node=False, default=112)
+    height: int = struct.field(pytree_node=False, default=64)
