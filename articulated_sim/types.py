@@ -70,3 +70,47 @@ class CameraRig:
     T_trailer_cam: jax.Array  # (6, 4, 4)
     width: int = struct.field(pytree_node=False, default=112)
     height: int = struct.field(pytree_node=False, default=64)
+
+
+SEG_CLASSES: tuple[str, ...] = (
+    "void",  # sky / nothing hit
+    "ground",
+    "road",
+    "lane_marking",
+    "road_divider",
+    "sidewalk",
+    "crosswalk",
+    "building",
+    "pole",
+    "vegetation",
+    "tractor",
+    "trailer",
+    "car",
+    "truck",
+    "bus",
+    "pedestrian",
+    "cyclist",
+)
+"""Semantic classes of the segmentation images and of every geom (index = class id)."""
+
+SEG_ID = {name: i for i, name in enumerate(SEG_CLASSES)}
+
+
+@struct.dataclass
+class Geoms:
+    """A flat list of primitive geoms in world coordinates: what the renderer and the LiDAR see.
+
+    ``type`` uses MuJoCo's ``mjtGeom`` values (PLANE=0, SPHERE=2, CAPSULE=3, ELLIPSOID=4,
+    CYLINDER=5, BOX=6) and ``size`` MuJoCo's meaning of size for that type (half-extents for boxes;
+    planes: half-extents in x/y, 0 meaning infinite). Shapes for G geoms; static town geoms, the
+    truck's geoms at one instant and agent boxes at one instant are concatenated along G.
+    """
+
+    type: jax.Array  # (G,) int32
+    size: jax.Array  # (G, 3)
+    pos: jax.Array  # (G, 3)
+    mat: jax.Array  # (G, 3, 3) geom-to-world rotation
+    rgba: jax.Array  # (G, 4) base color; alpha 0 = invisible to cameras and LiDAR
+    seg: jax.Array  # (G,) int32 index into SEG_CLASSES
+    instance: jax.Array  # (G,) int32 agent instance id, -1 for static stuff and the truck
+    texture: jax.Array  # (G,) int32 procedural texture id (0 = plain color); see render.py
