@@ -1,0 +1,136 @@
+"""Hitch geometry and the off-axle-hitch kinematic baseline (one the paper does not have).
+
+A tractor-trailer whose geometry is known needs one number per frame, the articulation angle
+``beta = yaw_tractor - yaw_trailer``, to place the trailer: :func:`front_rear_from_articulation`
+rebuilds ``T_front_rear`` from it (planar: pitch, roll and bounce of the sprung hitch are the
+residual this model cannot see). :func:`hitch_kinematics` integrates the off-axle-hitch model from
+the tractor's own odometry,
+
+    yaw_rate_trailer = (v sin(beta) - M yaw_rate_tractor cos(beta)) / L2,
+
+with ``M`` the hitch offset behind the tractor rear axle (negative when the fifth wheel sits ahead
+of it) and ``L2`` the kingpin-to-trailer-axle distance. :func:`hitch_kinematics_corrected` adds
+articulation measurements (e.g. from GNSS, :mod:`dcap_jax.baselines.kalman`) through a scalar
+extended Kalman filter.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dcap_jax import geometry as geo
+
+
+@struct.dataclass
+class HitchGeometry:
+    """What a calibration baseline is allowed to know: the rigid parts of the truck.
+
+    Tractor frame origin at the rear-axle center on the ground, trailer frame origin at the
+    trailer axle center on the ground (see ``articulated_sim.types``).
+    """
+
+    hitch_in_tractor: jax.Array  # (3,) fifth-wheel pivot in the tractor frame
+    kingpin_in_trailer: jax.Array  # (3,) the same pivot in the trailer frame
+    T_tractor_front: jax.Array  # (4, 4) CAM_FRONT mount
+    T_trailer_rear: jax.Array  # (4, 4) CAM_BACK mount
+    T_tractor_gnss: jax.Array  # (4, 4) tractor GNSS-IMU unit mount
+    T_trailer_gnss: jax.Array  # (4, 4) trailer GNSS-IMU unit mount
+
+    @property
+    def hitch_offset(self) -> jax.Array:
+        """M: hitch distance behind the tractor rear axle (negative = ahead)."""
+        return -self.hitch_in_tractor[0]
+
+    @property
+    def trailer_wheelbase(self) -> jax.Array:
+        """L2: kingpin to trailer axle."""
+        return self.kingpin_in_trailer[0]
+
+
+def tractor_trailer_from_articulation(beta: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """``T_tractor_trailer`` for articulation ``beta`` (rotation about the vertical hitch axis).
+
+    ``(...) -> (..., 4, 4)``.
+    """
+    zeros = jnp.zeros_like(beta)
+    R = geo.rpy_to_mat(jnp.stack([zeros, zeros, -beta], axis=-1))
+    t = geom.hitch_in_tractor - jnp.einsum("...ij,j->...i", R, geom.kingpin_in_trailer)
+    return geo.se3(R, t)
+
+
+def front_rear_from_articulation(beta: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """``T_front_rear`` for articulation ``beta``. ``(...) -> (..., 4, 4)``."""
+    T_tractor_trailer = tractor_trailer_from_articulation(beta, geom)
+    return geo.se3_inverse(geom.T_tractor_front) @ T_tractor_trailer @ geom.T_trailer_rear
+
+
+def articulation_rate(beta: jax.Array, v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """d(beta)/dt of the off-axle-hitch model."""
+    M, L2 = geom.hitch_offset, geom.trailer_wheelbase
+    trailer_rate = (v * jnp.sin(beta) - M * yaw_rate * jnp.cos(beta)) / L2
+    return yaw_rate - trailer_rate
+
+
+def _rk4(beta, v0, w0, v1, w1, geom, dt):
+    """One RK4 step with the odometry linearly interpolated between two frames."""
+    vm, wm = 0.5 * (v0 + v1), 0.5 * (w0 + w1)
+    k1 = articulation_rate(beta, v0, w0, geom)
+    k2 = articulation_rate(beta + 0.5 * dt * k1, vm, wm, geom)
+    k3 = articulation_rate(beta + 0.5 * dt * k2, vm, wm, geom)
+    k4 = articulation_rate(beta + dt * k3, v1, w1, geom)
+    return beta + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def hitch_kinematics(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, dt: float = 0.1,
+                     beta0: jax.Array | float = 0.0) -> jax.Array:
+    """Articulation ``(T,)`` integrated from tractor odometry ``speed (T,)``, ``yaw_rate (T,)``.
+
+    Odometry is interpolated linearly between frames; ``beta[0] = beta0``.
+    """
+    if speed.shape != yaw_rate.shape or speed.ndim != 1:
+        raise ValueError(f"speed and yaw_rate must both be (T,), got {speed.shape} and {yaw_rate.shape}")
+
+    def step(beta, inputs):
+        v0, w0, v1, w1 = inputs
+        nxt = _rk4(beta, v0, w0, v1, w1, geom, dt)
+        return nxt, nxt
+
+    beta0 = jnp.asarray(beta0, dtype=speed.dtype)
+    _, rest = jax.lax.scan(step, beta0, (speed[:-1], yaw_rate[:-1], speed[1:], yaw_rate[1:]))
+    return jnp.concatenate([beta0[None], rest])
+
+
+def hitch_kinematics_corrected(speed: jax.Array, yaw_rate: jax.Array, beta_meas: jax.Array,
+                               meas_std: jax.Array | float, geom: HitchGeometry, dt: float = 0.1,
+                               process_std: float = 0.003) -> jax.Array:
+    """Kinematic prediction corrected by articulation measurements (scalar EKF). ``-> (T,)``.
+
+    ``beta_meas (T,)`` may hold NaN where no measurement exists (e.g. GNSS outage): those frames
+    are prediction only.
+    """
+    meas_std = jnp.broadcast_to(jnp.asarray(meas_std, dtype=speed.dtype), beta_meas.shape)
+
+    def update(beta, P, z, r):
+        have = jnp.isfinite(z)
+        K = P / (P + r**2)
+        innov = geo.wrap_angle(jnp.where(have, z, beta) - beta)
+        return beta + jnp.where(have, K * innov, 0.0), jnp.where(have, (1 - K) * P, P)
+
+    beta0 = jnp.where(jnp.isfinite(beta_meas[0]), beta_meas[0], 0.0)
+    P0 = jnp.where(jnp.isfinite(beta_meas[0]), meas_std[0] ** 2, 0.1)
+
+    def step(carry, inputs):
+        beta, P = carry
+        v0, w0, v1, w1, z, r = inputs
+        # Prediction through the kinematic model, linearized for the covariance.
+        Fk = jax.grad(lambda b: _rk4(b, v0, w0, v1, w1, geom, dt))(beta)
+        beta = _rk4(beta, v0, w0, v1, w1, geom, dt)
+        P = Fk * P * Fk + process_std**2
+        beta, P = update(beta, P, z, r)
+        return (beta, P), beta
+
+    _, rest = jax.lax.scan(step, (beta0, P0), (speed[:-1], yaw_rate[:-1], speed[1:], yaw_rate[1:],
+                                                beta_meas[1:], meas_std[1:]))
+    return jnp.concatenate([beta0[None], rest])
