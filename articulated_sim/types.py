@@ -54,6 +54,9 @@ class Trajectory:
     T_front_rear: jax.Array  # (T, 4, 4) CAM_BACK in the CAM_FRONT frame: the dCAP target
     maneuver: jax.Array  # (T,) int32 index into scenarios.MANEUVERS
     jackknife: jax.Array  # (T,) bool, articulation beyond the model's jackknife threshold
+    # Added by the physics core (defaults keep hand-built Trajectories valid):
+    qpos: jax.Array | None = None  # (T, nq) MJX joint positions; pose geoms with mjx.kinematics
+    reference_xy: jax.Array | None = None  # (T, 2) the tractor's reference rear-axle position
 
 
 @struct.dataclass
