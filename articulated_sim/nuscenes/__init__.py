@@ -1,0 +1,1 @@
+"""The benchmark in nuScenes format: export (``export``), schema check (``schema``), readers (``reader``)."""
