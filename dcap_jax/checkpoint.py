@@ -10,7 +10,7 @@ A run folder looks like::
       metrics.jsonl, tb/   logs written by :mod:`dcap_jax.train`
 
 Retention keeps the last ``keep_last`` steps plus the ``keep_best`` steps with the lowest
-validation metric (``val_delta_T`` by default). Every checkpoint carries its config, so
+validation metric (``val_dT``, the mean ΔT, by default). Every checkpoint carries its config, so
 :func:`read_checkpoint_config` plus the model presets rebuild the network without the code that
 trained it.
 """
@@ -34,8 +34,18 @@ log = logging.getLogger(__name__)
 CHECKPOINT_DIR = "checkpoints"
 QUARANTINE_DIR = "corrupt"
 CONFIG_FILE = "config.json"
-BEST_METRIC = "val_delta_T"
+BEST_METRIC = "val_dT"
 _ITEMS = ("state", "config")
+
+
+class _DropUnrankedSaveWarning(logging.Filter):
+    """Saves between evaluations carry no metrics on purpose; Orbax warns about each one."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "did not provide metrics" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_DropUnrankedSaveWarning())
 
 
 class CheckpointError(RuntimeError):

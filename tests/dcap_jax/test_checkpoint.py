@@ -37,7 +37,7 @@ def test_keeps_last_n_and_best(tmp_path):
     val = {1: 0.9, 2: 0.2, 3: 0.7, 4: 0.8, 5: 0.6}
     with RunCheckpointer(tmp_path, keep_last=2, keep_best=1, async_save=False) as ckpt:
         for step, dT in val.items():
-            ckpt.save(step, _state(step), {"name": "t"}, metrics={"val_delta_T": dT})
+            ckpt.save(step, _state(step), {"name": "t"}, metrics={"val_dT": dT})
         assert ckpt.all_steps() == [2, 4, 5]
         assert ckpt.best_step() == 2
         restored = ckpt.restore(2, ABSTRACT)
@@ -46,7 +46,7 @@ def test_keeps_last_n_and_best(tmp_path):
 
 def test_steps_without_metrics_are_kept_only_as_recent(tmp_path):
     with RunCheckpointer(tmp_path, keep_last=1, keep_best=1, async_save=False) as ckpt:
-        ckpt.save(1, _state(1), {}, metrics={"val_delta_T": 0.5})
+        ckpt.save(1, _state(1), {}, metrics={"val_dT": 0.5})
         ckpt.save(2, _state(2), {})
         ckpt.save(3, _state(3), {})
         assert ckpt.all_steps() == [1, 3]
@@ -55,7 +55,7 @@ def test_steps_without_metrics_are_kept_only_as_recent(tmp_path):
 
 def test_metrics_must_name_the_ranking_metric(tmp_path):
     with RunCheckpointer(tmp_path, async_save=False) as ckpt:
-        with pytest.raises(ValueError, match="val_delta_T"):
+        with pytest.raises(ValueError, match="val_dT"):
             ckpt.save(1, _state(1), {}, metrics={"loss": 1.0})
 
 

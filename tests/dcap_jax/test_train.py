@@ -1,0 +1,198 @@
+"""The training loop on synthetic batches: updates, frozen encoder, exact resume, NaN stop, data parallel."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dcap_jax import checkpoint
+from dcap_jax import train as tr
+
+IMAGE = (16, 32)
+# One model/optimizer spec for every test: they then share one compiled step.
+CFG = tr.TrainConfig(
+    name="test",
+    model={"image_size": list(IMAGE)},
+    optim=tr.OptimConfig(learning_rate=3e-3),
+    batch_size=4,
+    num_epochs=2,
+    log_every=2,
+    ckpt_every_steps=2,
+    keep_last=3,
+)
+
+
+def _sources():
+    return tr.SyntheticSource(12, 4, IMAGE, seed=0), tr.SyntheticSource(6, 3, IMAGE, seed=1, shuffle=False)
+
+
+def _leaves(tree) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(tree))]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "straight"
+    train_src, val_src = _sources()
+    losses = []
+    result = tr.train(CFG, run_dir, train_source=train_src, val_source=val_src, progress=False,
+                      on_step=lambda step, m: losses.append(m["loss"]))
+    return result, losses
+
+
+def test_run_trains_logs_and_checkpoints(uninterrupted):
+    result, losses = uninterrupted
+    assert int(result.state.step) == 6 and result.resumed_from is None
+    assert np.isfinite(losses).all() and losses[-1] < losses[0]
+    run = result.run_dir
+    records = [json.loads(line) for line in (run / tr.METRICS_FILE).read_text().splitlines()]
+    train_steps = [r["step"] for r in records if r.get("split") == "train"]
+    val = [r for r in records if r.get("split") == "val"]
+    assert train_steps == [2, 4, 6]
+    assert [r["step"] for r in val] == [3, 6]
+    assert {"val_dT", "val_rra_rad", "val_dx", "val_dy", "val_dz"} <= set(val[-1])
+    assert val[-1]["val_dT"] == pytest.approx(result.val_metrics["val_dT"])
+    assert list((run / tr.TB_DIR).glob("events.out.tfevents.*"))
+    saved = json.loads((run / checkpoint.CONFIG_FILE).read_text())
+    assert tr.TrainConfig.from_dict(saved["train"]) == CFG
+    assert saved["model"]["image_size"] == list(IMAGE)
+    with checkpoint.RunCheckpointer(run, read_only=True) as ckpt:
+        assert ckpt.all_steps() == [3, 4, 6]  # last 3 (2 dropped) and the best
+        assert ckpt.best_step() in (3, 6)
+        assert ckpt.read_config(6) == saved
+
+
+def test_frozen_encoder_is_not_updated(uninterrupted):
+    result, _ = uninterrupted
+    train_src, _ = _sources()
+    model_cfg = tr.resolve_model_config(CFG)
+    assert model_cfg.frozen_encoder
+    example = {k: v[:1] for k, v in next(train_src.epoch(0)).items() if k in tr.BATCH_KEYS}
+    spec = result.state.spec
+    fresh = tr.init_state_jit(spec, example, CFG.seed)
+    trained = result.state.params["params"]
+    for name in trained:
+        same = all(np.array_equal(a, b) for a, b in zip(_leaves(fresh.params["params"][name]), _leaves(trained[name])))
+        assert same == (name == "encoder"), f"{name}: unchanged={same}"
+
+
+def test_killed_run_resumes_to_identical_parameters(uninterrupted, tmp_path, caplog):
+    expected, expected_losses = uninterrupted
+    run_dir = tmp_path / "killed"
+    train_src, val_src = _sources()
+
+    def crash(step, _):
+        if step == 5:
+            raise KeyboardInterrupt("simulated kill")
+
+    with pytest.raises(KeyboardInterrupt):
+        tr.train(CFG, run_dir, train_source=train_src, val_source=val_src, progress=False, on_step=crash)
+    # The newest checkpoint (step 4) is damaged, as by a crash during its write.
+    for p in (run_dir / "checkpoints" / "4").rglob("*"):
+        if p.is_file() and p.parent.name == "d":
+            p.write_bytes(b"\0\0")
+    log_before = (run_dir / tr.METRICS_FILE).read_text()
+
+    losses = []
+    result = tr.train(CFG, run_dir, train_source=train_src, val_source=val_src, progress=False,
+                      on_step=lambda step, m: losses.append(m["loss"]))
+    assert result.resumed_from == 3
+    assert any("failed to restore" in r.getMessage() for r in caplog.records)
+    assert [p.name.split("-")[0] for p in (run_dir / checkpoint.QUARANTINE_DIR).iterdir()] == ["4"]
+    for a, b in zip(_leaves(result.state), _leaves(expected.state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert losses == expected_losses[3:]
+    log_after = (run_dir / tr.METRICS_FILE).read_text()
+    assert log_after.startswith(log_before) and '"event": "resume"' in log_after
+
+
+def test_resume_with_another_config_is_refused(uninterrupted):
+    result, _ = uninterrupted
+    other = tr.override(CFG, ["optim.learning_rate=1e-3"])
+    train_src, val_src = _sources()
+    with pytest.raises(ValueError, match="optim"):
+        tr.train(other, result.run_dir, train_source=train_src, val_source=val_src, progress=False)
+
+
+class _NaNAfter:
+    """Wraps a source; from batch ``at`` on the targets are NaN."""
+
+    def __init__(self, source, at):
+        self.source, self.at = source, at
+        self.steps_per_epoch = source.steps_per_epoch
+
+    def epoch(self, epoch, start=0):
+        for i, batch in enumerate(self.source.epoch(epoch, start), start):
+            if i >= self.at:
+                batch = dict(batch, T_front_rear=np.full_like(batch["T_front_rear"], np.nan))
+            yield batch
+
+
+def test_nan_loss_stops_with_a_clear_message(tmp_path):
+    train_src, _ = _sources()
+    with pytest.raises(tr.NonFiniteLossError, match="at step 2"):
+        tr.train(CFG, tmp_path / "nan", train_source=_NaNAfter(train_src, 1), progress=False)
+    records = (tmp_path / "nan" / tr.METRICS_FILE).read_text()
+    assert '"event": "nonfinite_loss"' in records
+
+
+def test_bad_config_raises_before_compiling(tmp_path):
+    train_src, _ = _sources()
+    for bad, field in [
+        (tr.override(CFG, ["batch_size=0"]), "batch_size"),
+        (tr.override(CFG, ["optim.schedule=linear"]), "schedule"),
+        (tr.override(CFG, ["loss.w_trans=0", "loss.w_rot=0"]), "loss weights"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            tr.train(bad, tmp_path / "bad", train_source=train_src, progress=False)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="unknown field"):
+        tr.override(CFG, ["optim.lr=1"])
+    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+        tr.TrainConfig.from_dict({"epochs": 3})
+
+
+def test_config_round_trips_through_json():
+    cfg = tr.override(CFG, ["model.use_cta=false", "optim.schedule=cosine", "data.root=data/x"])
+    assert cfg.model["use_cta"] is False and cfg.optim.schedule == "cosine"
+    assert tr.TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+_DATA_PARALLEL = textwrap.dedent(
+    """
+    import sys, json
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_train import CFG, _sources
+    from dcap_jax import train as tr
+    assert jax.device_count() == 4, jax.devices()
+    train_src, val_src = _sources()
+    r = tr.train(CFG, {run!r}, train_source=train_src, val_source=val_src, progress=False)
+    leaves = jax.tree.leaves(r.state.params)
+    assert all(x.sharding.is_fully_replicated and len(x.sharding.device_set) == 4 for x in leaves)
+    np.savez({out!r}, *[np.asarray(x) for x in leaves])
+    print(json.dumps(r.val_metrics))
+    """
+)
+
+
+def test_data_parallel_on_four_devices_matches_one(uninterrupted, tmp_path):
+    expected, _ = uninterrupted
+    script = _DATA_PARALLEL.format(tests=str(Path(__file__).parent), run=str(tmp_path / "dp"), out=str(tmp_path / "p.npz"))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    val = json.loads(proc.stdout.strip().splitlines()[-1])
+    got = np.load(tmp_path / "p.npz")
+    for i, ref in enumerate(_leaves(expected.state.params)):
+        # Sharded reductions sum in another order: equal up to float32 rounding through 6 Adam steps.
+        np.testing.assert_allclose(got[f"arr_{i}"], ref, rtol=1e-3, atol=1e-4)
+    # 6 validation samples in batches of 3 on 4 devices: padded, then the padding dropped.
+    assert val["val_n"] == 6
+    assert val["val_dT"] == pytest.approx(expected.val_metrics["val_dT"], rel=1e-3)
