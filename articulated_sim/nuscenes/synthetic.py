@@ -22,6 +22,7 @@ from articulated_sim.sensors import mount_pose
 L2 = 12.3  # kingpin to trailer axle, m
 HITCH_X = 0.3  # fifth wheel ahead of the tractor rear axle, m
 MANEUVER_NAMES = ("straight", "single_turn")
+T_TRACTOR_LIDAR = np.array([[1.0, 0, 0, 1.5], [0, 1.0, 0, 0], [0, 0, 1.0, 3.6], [0, 0, 0, 1.0]])
 
 
 def _planar(x: np.ndarray, y: np.ndarray, yaw: np.ndarray, roll: np.ndarray | None = None) -> np.ndarray:
@@ -175,3 +176,30 @@ def synthetic_map(name: str, traj: types.Trajectory, margin: float = 20.0, resol
     layers["lane_divider"][H // 2] = True
     layers["walkway"][H // 4 - 4 : H // 4] = True
     return export.TownMap(name=name, location="Synthetic", layers=layers, origin=(float(x0), float(y0)), resolution=resolution)
+
+
+def write_synthetic_dataset(root: str, num_scenes: int = 3, num_frames: int = 7, version: str = "v1.0-mini") -> dict:
+    """Export ``num_scenes`` synthetic scenes (yaw rates 0.08, 0.12, ... rad/s) and finalize.
+
+    Returns the ground truth per scene name: ``(Trajectory, CameraRig, AgentTracks)``.
+    """
+    truth = {}
+    for i in range(num_scenes):
+        name = f"scene-{i:04d}"
+        traj, rig = synthetic_trajectory(num_frames=num_frames, yaw_rate=0.08 + 0.04 * i)
+        agents = synthetic_agents(traj)
+        lidar = synthetic_lidar(traj, agents, T_TRACTOR_LIDAR, seed=i)
+        town_map = synthetic_map(name, traj)
+        export.write_town_map(root, town_map)
+        scene = export.scene_from_trajectory(
+            name=name, index=i, town="Synthetic", trailer_type="dry_van", traj=traj, rig=rig,
+            images=synthetic_images(num_frames, rig.width, rig.height), lidar=lidar,
+            T_tractor_lidar=T_TRACTOR_LIDAR,
+            gnss={u: {"position": np.asarray(getattr(traj, f"T_world_{u}"))[:, :3, 3]} for u in ("tractor", "trailer")},
+            maneuver_names=MANEUVER_NAMES, agents=agents, map_name=name,
+            world_offset=np.array([-town_map.origin[0], -town_map.origin[1], 0.0]),
+        )
+        export.write_scene(root, scene)
+        truth[name] = (traj, rig, agents)
+    export.finalize(root, version, split_seed=0, manifest={"maneuvers": list(MANEUVER_NAMES)})
+    return truth

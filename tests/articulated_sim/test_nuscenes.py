@@ -25,37 +25,13 @@ from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box  # noqa: 
 VERSION = "v1.0-mini"
 NUM_SCENES = 5
 NUM_FRAMES = 7
-T_TRACTOR_LIDAR = np.array([[1.0, 0, 0, 1.5], [0, 1.0, 0, 0], [0, 0, 1.0, 3.6], [0, 0, 0, 1.0]])
-
-
-def write_synthetic(root: str, num_scenes: int = NUM_SCENES, num_frames: int = NUM_FRAMES) -> dict:
-    """Export ``num_scenes`` synthetic scenes; returns the ground truth per scene name."""
-    truth = {}
-    for i in range(num_scenes):
-        name = f"scene-{i:04d}"
-        traj, rig = synthetic.synthetic_trajectory(num_frames=num_frames, yaw_rate=0.08 + 0.04 * i)
-        agents = synthetic.synthetic_agents(traj)
-        lidar = synthetic.synthetic_lidar(traj, agents, T_TRACTOR_LIDAR, seed=i)
-        town_map = synthetic.synthetic_map(name, traj)
-        export.write_town_map(root, town_map)
-        scene = export.scene_from_trajectory(
-            name=name, index=i, town="Synthetic", trailer_type="dry_van", traj=traj, rig=rig,
-            images=synthetic.synthetic_images(num_frames, rig.width, rig.height), lidar=lidar,
-            T_tractor_lidar=T_TRACTOR_LIDAR,
-            gnss={u: {"position": np.asarray(getattr(traj, f"T_world_{u}"))[:, :3, 3]} for u in ("tractor", "trailer")},
-            maneuver_names=synthetic.MANEUVER_NAMES, agents=agents, map_name=name,
-            world_offset=np.array([-town_map.origin[0], -town_map.origin[1], 0.0]),
-        )
-        export.write_scene(root, scene)
-        truth[name] = (traj, rig, agents)
-    export.finalize(root, VERSION, split_seed=0, manifest={"maneuvers": list(synthetic.MANEUVER_NAMES)})
-    return truth
+T_TRACTOR_LIDAR = synthetic.T_TRACTOR_LIDAR
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("nusc"))
-    truth = write_synthetic(root)
+    truth = synthetic.write_synthetic_dataset(root, num_scenes=NUM_SCENES, num_frames=NUM_FRAMES, version=VERSION)
     return root, truth
 
 
@@ -323,12 +299,12 @@ def _tree_digest(folder: str) -> str:
 
 def test_export_is_deterministic_and_resumes(tmp_path):
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
-    write_synthetic(a, num_scenes=2, num_frames=3)
+    synthetic.write_synthetic_dataset(a, num_scenes=2, num_frames=3, version=VERSION)
     # b: a crash left a half-written scene folder behind; it must not count, and a rerun heals it.
     os.makedirs(os.path.join(b, "samples", ".scene-0001.tmp", "CAM_FRONT"))
     open(os.path.join(b, "samples", ".scene-0001.tmp", "CAM_FRONT", "junk.jpg"), "w").close()
     assert export.complete_scenes(b) == []
-    write_synthetic(b, num_scenes=2, num_frames=3)
+    synthetic.write_synthetic_dataset(b, num_scenes=2, num_frames=3, version=VERSION)
     assert export.complete_scenes(b) == ["scene-0000", "scene-0001"]
     assert not os.path.exists(os.path.join(b, "samples", ".scene-0001.tmp"))
     assert _tree_digest(a) == _tree_digest(b)
