@@ -245,3 +245,45 @@ def is_rigid(T: jax.Array, atol: float = 1e-4) -> jax.Array:
     last = jnp.all(jnp.abs(T[..., 3, :] - jnp.array([0.0, 0.0, 0.0, 1.0], dtype=T.dtype)) < atol, axis=-1)
     finite = jnp.all(jnp.isfinite(T), axis=(-1, -2))
     return ortho & det & last & finite
+
+
+def se2(dp: jax.Array) -> jax.Array:
+    """Homogeneous 2D transform of a planar pose ``(x, y, yaw)``. ``(..., 3) -> (..., 3, 3)``."""
+    x, y, yaw = jnp.moveaxis(dp, -1, 0)
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    return jnp.stack(
+        [jnp.stack([c, -s, x], -1), jnp.stack([s, c, y], -1), jnp.stack([zero, zero, one], -1)], axis=-2
+    )
+
+
+def se2_to_planar(M: jax.Array) -> jax.Array:
+    """Inverse of :func:`se2`. ``(..., 3, 3) -> (..., 3)`` as ``(x, y, yaw)``, yaw in (-pi, pi]."""
+    return jnp.stack([M[..., 0, 2], M[..., 1, 2], jnp.arctan2(M[..., 1, 0], M[..., 0, 0])], axis=-1)
+
+
+def planar_motion_to_last(ego: jax.Array) -> jax.Array:
+    """Motion from every frame of a queue to its last frame, each in its own frame.
+
+    ``ego (..., Q, 3)``: ``ego[..., q, :]`` is the planar motion from frame q-1 to q in frame q-1
+    (``ego[..., 0, :]`` is unused). Returns ``(..., Q, 3)`` whose row q is the pose of frame Q-1 in
+    frame q, i.e. ``se2(ego[q+1]) @ ... @ se2(ego[Q-1])``; the last row is zero.
+    """
+    q_len = ego.shape[-2]
+    acc = jnp.broadcast_to(jnp.eye(3, dtype=ego.dtype), ego.shape[:-2] + (3, 3))
+    rows = [acc]
+    for q in range(q_len - 1, 0, -1):
+        acc = se2(ego[..., q, :]) @ acc
+        rows.append(acc)
+    return se2_to_planar(jnp.stack(rows[::-1], axis=-3))
+
+
+def propagate_rig(T_front_rear: jax.Array, T_trailer_cam: jax.Array, rear_index: int) -> jax.Array:
+    """Poses of all trailer-rig cameras in the front-camera frame from the rear camera's pose.
+
+    ``T_front_rear (..., 4, 4)``, ``T_trailer_cam (K, 4, 4)`` the fixed mounts of the rig's cameras
+    in the trailer frame, ``rear_index`` the row of CAM_BACK in it -> ``(..., K, 4, 4)`` with
+    ``T_front_k = T_front_rear @ inv(T_trailer_rear) @ T_trailer_k``.
+    """
+    T_rear_cam = se3_inverse(T_trailer_cam[rear_index]) @ T_trailer_cam  # (K, 4, 4)
+    return T_front_rear[..., None, :, :] @ T_rear_cam

@@ -1,0 +1,251 @@
+"""dCAP: backbone camera tokens -> CCA -> CTA -> AdaLN refinement -> rear-camera pose.
+
+Shapes: B batch, Q temporal queue (index Q-1 is the current frame t), S cameras (order of
+``articulated_sim.types.CAMERA_NAMES``), H x W images, C token width. The output pose is
+``T_front_rear`` (CAM_BACK in the CAM_FRONT frame) as ``[tx, ty, tz, qw, qx, qy, qz]``.
+
+Typical use::
+
+    cfg = get_config("tiny")
+    model = DCAP(cfg)
+    params = model.init(key, images, ego_motion, history_valid)
+    out = model.apply(params, images, ego_motion, history_valid)   # out["pose_enc"] (B, 3, 7)
+
+``validate_inputs`` is called by ``DCAP.__call__``: shape errors are raised while tracing (before
+anything compiles), value errors (NaN/Inf, images outside [0, 1], no current frame, no camera) on
+concrete arrays; call it yourself on a batch before handing it to a jitted step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+import numpy as np
+
+from dcap_jax.models.cca import CameraCrossAttention
+from dcap_jax.models.config import DCAPConfig, get_config
+from dcap_jax.models.cta import CameraTemporalAttention
+from dcap_jax.models.encoder import Encoder
+from dcap_jax.models.refine import PoseRefiner
+
+__all__ = ["DCAP", "DCAPConfig", "get_config", "validate_inputs", "trainable_mask", "param_counts", "example_inputs"]
+
+
+class DCAP(nn.Module):
+    """The dCAP network. Top-level parameter keys: ``encoder``, ``cca``, ``cta``, ``refine``
+    (``encoder`` absent with ``token_input``, ``cca``/``cta`` absent when switched off)."""
+
+    cfg: DCAPConfig
+
+    def setup(self):
+        cfg = self.cfg
+        if not cfg.token_input:
+            self.encoder = Encoder(cfg)
+        if cfg.use_cca:
+            self.cca = CameraCrossAttention(cfg)
+        if cfg.use_cta:
+            self.cta = CameraTemporalAttention(cfg)
+        self.refine = PoseRefiner(cfg)
+
+    def encode(self, images: jax.Array, camera_mask: jax.Array | None = None) -> jax.Array:
+        """Backbone camera tokens. ``images (B, Q, S, H, W, 3)``, ``camera_mask (B, S)`` -> ``(B, Q, S, C)``.
+
+        With ``frozen_encoder`` the tokens carry no gradient, so training may precompute them once.
+        """
+        if self.cfg.token_input:
+            raise ValueError("this config has token_input=True and no encoder; pass tokens instead")
+        b, q = images.shape[:2]
+        mask = None if camera_mask is None else jnp.repeat(camera_mask, q, axis=0)
+        tokens = self.encoder(images.reshape((b * q,) + images.shape[2:]), mask)
+        tokens = tokens.reshape((b, q) + tokens.shape[1:])
+        return jax.lax.stop_gradient(tokens) if self.cfg.frozen_encoder else tokens
+
+    def rear_tokens(self, tokens: jax.Array, camera_mask: jax.Array | None = None) -> jax.Array:
+        """Per-frame rear-camera token (CCA output, or the raw CAM_BACK token without CCA).
+
+        ``tokens (B, Q, S, C)`` -> ``(B, Q, C)``. Frames are independent, which is what lets the
+        streaming calibrator cache them.
+        """
+        b, q, s, c = tokens.shape
+        if not self.cfg.use_cca:
+            rear = tokens[:, :, self.cfg.rear_cam]
+            if camera_mask is not None:
+                rear = jnp.where(camera_mask[:, None, self.cfg.rear_cam, None], rear, 0.0)
+            return rear
+        mask = None if camera_mask is None else jnp.repeat(camera_mask, q, axis=0)
+        return self.cca(tokens.reshape(b * q, s, c), mask).reshape(b, q, c)
+
+    def decode(
+        self,
+        rear_tokens: jax.Array,
+        ego_motion: jax.Array,
+        history_valid: jax.Array,
+        context: jax.Array | None = None,
+        camera_mask: jax.Array | None = None,
+    ) -> dict:
+        """CTA over the queue, then refinement -> ``{"pose_enc": (B, I, 7)}``.
+
+        ``rear_tokens (B, Q, C)``, ``ego_motion (B, Q, 3)``, ``history_valid (B, Q)``;
+        ``context (B, S, C)`` the current frame's camera tokens (needed with ``refine_context``).
+        """
+        if self.cfg.use_cta:
+            g = self.cta(rear_tokens, ego_motion.astype(jnp.float32), history_valid)
+        else:
+            g = rear_tokens[:, -1]
+        return {"pose_enc": self.refine(g, context, camera_mask)}
+
+    def __call__(
+        self,
+        images: jax.Array | None,
+        ego_motion: jax.Array,
+        history_valid: jax.Array,
+        camera_mask: jax.Array | None = None,
+        *,
+        tokens: jax.Array | None = None,
+    ) -> dict:
+        """``images (B, Q, S, H, W, 3)`` float in [0, 1] (or ``tokens (B, Q, S, C)``),
+        ``ego_motion (B, Q, 3)``, ``history_valid (B, Q)`` bool, ``camera_mask (B, S)`` bool or None
+        -> ``{"pose_enc": (B, iterations, 7)}``, the last iteration being the final pose."""
+        cfg = self.cfg
+        validate_inputs(cfg, images, ego_motion, history_valid, camera_mask, tokens=tokens)
+        if tokens is None:
+            # Without CTA only the current frame matters: do not encode the history.
+            frames = images if cfg.use_cta else images[:, -1:]
+            tokens = self.encode(frames, camera_mask)
+        elif not cfg.use_cta:
+            tokens = tokens[:, -1:]
+        tokens = tokens.astype(jnp.float32)
+        rear = self.rear_tokens(tokens, camera_mask)
+        if not cfg.use_cta:
+            ego_motion, history_valid = ego_motion[:, -1:], history_valid[:, -1:]
+        return self.decode(rear, ego_motion, history_valid, tokens[:, -1], camera_mask)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_shape(name: str, x, expected: tuple) -> None:
+    """``expected`` holds ints or None (any size)."""
+    shape = tuple(np.shape(x))
+    ok = len(shape) == len(expected) and all(e is None or e == s for e, s in zip(expected, shape))
+    if not ok:
+        pretty = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
+        raise ValueError(f"{name} must have shape {pretty}, got {shape}")
+
+
+def validate_inputs(
+    cfg: DCAPConfig,
+    images,
+    ego_motion,
+    history_valid,
+    camera_mask=None,
+    *,
+    tokens=None,
+) -> None:
+    """Raise ValueError naming the problem for bad model inputs (see the module docstring).
+
+    Shapes are always checked; values only for concrete (non-traced) arrays.
+    """
+    if tokens is None:
+        if cfg.token_input:
+            raise ValueError("config has token_input=True: pass tokens=(B, Q, S, C), not images")
+        if images is None:
+            raise ValueError("images are required (or tokens=...)")
+        if images.ndim == 6 and images.shape[2] != cfg.num_cams:
+            raise ValueError(f"images have {images.shape[2]} cameras, the config expects num_cams={cfg.num_cams}")
+        h, w = cfg.image_size
+        _check_shape("images", images, (None, cfg.queue_len, cfg.num_cams, h, w, 3))
+        if not jnp.issubdtype(images.dtype, jnp.floating):
+            raise ValueError(f"images must be floating point in [0, 1], got dtype {images.dtype}")
+        data, data_name = images, "images"
+    else:
+        if tokens.ndim == 4 and tokens.shape[2] != cfg.num_cams:
+            raise ValueError(f"tokens have {tokens.shape[2]} cameras, the config expects num_cams={cfg.num_cams}")
+        _check_shape("tokens", tokens, (None, cfg.queue_len, cfg.num_cams, cfg.token_dim))
+        data, data_name = tokens, "tokens"
+    b = data.shape[0]
+    _check_shape("ego_motion", ego_motion, (b, cfg.queue_len, 3))
+    _check_shape("history_valid", history_valid, (b, cfg.queue_len))
+    if history_valid.dtype != jnp.bool_:
+        raise ValueError(f"history_valid must be bool, got dtype {history_valid.dtype}")
+    if camera_mask is not None:
+        _check_shape("camera_mask", camera_mask, (b, cfg.num_cams))
+        if camera_mask.dtype != jnp.bool_:
+            raise ValueError(f"camera_mask must be bool, got dtype {camera_mask.dtype}")
+
+    if _is_concrete(data):
+        values = np.asarray(data)
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{data_name} contain NaN or Inf")
+        if tokens is None and (values.min() < -1e-3 or values.max() > 1 + 1e-3):
+            raise ValueError(
+                f"images must lie in [0, 1] (got [{values.min():.3g}, {values.max():.3g}]); uint8 images need / 255"
+            )
+    if _is_concrete(ego_motion) and not np.all(np.isfinite(np.asarray(ego_motion))):
+        raise ValueError("ego_motion contains NaN or Inf")
+    if _is_concrete(history_valid) and not np.all(np.asarray(history_valid)[:, -1]):
+        raise ValueError("history_valid[:, -1] must be True: the last queue entry is the current frame")
+    if camera_mask is not None and _is_concrete(camera_mask):
+        m = np.asarray(camera_mask)
+        if not np.all(m.any(axis=1)):
+            raise ValueError("camera_mask has a sample with no camera at all")
+
+
+def trainable_mask(params, cfg: DCAPConfig):
+    """Pytree of bools like ``params``: False for the encoder when ``cfg.frozen_encoder``.
+
+    Accepts the variables dict returned by ``init`` (``{"params": {...}}``) or its inner dict.
+    """
+
+    def leaf(path, _):
+        keys = [getattr(k, "key", None) for k in path]
+        if keys and keys[0] == "params":
+            keys = keys[1:]
+        return not (cfg.frozen_encoder and keys and keys[0] == "encoder")
+
+    return jax.tree_util.tree_map_with_path(leaf, params)
+
+
+def example_inputs(cfg: DCAPConfig, batch: int = 1, abstract: bool = False):
+    """Inputs of the right shapes for ``init``: ``(images or None, ego, valid, tokens or None)``.
+
+    ``abstract=True`` returns ``jax.ShapeDtypeStruct`` s for ``jax.eval_shape``.
+    """
+    h, w = cfg.image_size
+    shapes = dict(
+        images=((batch, cfg.queue_len, cfg.num_cams, h, w, 3), jnp.float32),
+        ego=((batch, cfg.queue_len, 3), jnp.float32),
+        valid=((batch, cfg.queue_len), jnp.bool_),
+        tokens=((batch, cfg.queue_len, cfg.num_cams, cfg.token_dim), jnp.float32),
+    )
+    if abstract:
+        arrays = {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in shapes.items()}
+    else:
+        # Mid-grey images, no motion, full history: valid inputs that pass validate_inputs.
+        arrays = {k: jnp.full(shape, 0.5 if dtype == jnp.float32 else True, dtype) for k, (shape, dtype) in shapes.items()}
+        arrays["ego"] = jnp.zeros_like(arrays["ego"])
+    if cfg.token_input:
+        return None, arrays["ego"], arrays["valid"], arrays["tokens"]
+    return arrays["images"], arrays["ego"], arrays["valid"], None
+
+
+def param_counts(cfg: DCAPConfig) -> dict[str, int]:
+    """Parameters per top-level module (``encoder``, ``cca``, ``cta``, ``refine``) and ``trainable``.
+
+    Uses ``jax.eval_shape``: nothing is allocated, so this is cheap even for the full model.
+    """
+    images, ego, valid, tokens = example_inputs(cfg, abstract=True)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    shapes = jax.eval_shape(
+        lambda k, im, e, v, t: DCAP(cfg).init(k, im, e, v, tokens=t), key, images, ego, valid, tokens
+    )["params"]
+    counts = {name: sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(sub)) for name, sub in shapes.items()}
+    mask = trainable_mask(shapes, cfg)
+    counts["trainable"] = sum(
+        math.prod(x.shape) for x, m in zip(jax.tree_util.tree_leaves(shapes), jax.tree_util.tree_leaves(mask)) if m
+    )
+    return counts
