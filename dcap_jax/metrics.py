@@ -1,0 +1,131 @@
+"""Trailer-pose metrics exactly as the paper reports them, and the appendix's scale alignment.
+
+For predicted and ground-truth ``T_front_rear`` (N frames):
+
+* ΔT: mean Euclidean translation error ``mean ‖t̂ - t‖`` (m);
+* Δx, Δy, Δz: mean absolute error per axis (m), axes of the CAM_FRONT (OpenCV) frame;
+* RRA: mean geodesic angle ``arccos((tr(R̂ᵀR) - 1) / 2)``. The paper prints
+  ``arccos(½ tr(R̂ᵀR) - 1)``, a misplaced parenthesis (that expression is undefined for any
+  rotation error under 120 degrees). Evaluated as ``atan2(sin, cos)`` of the relative rotation
+  in float64, which stays accurate near 0 where arccos loses all precision. Reported in radians
+  (the paper's tables) and degrees.
+
+Metrics run on the host in float64 numpy: evaluation is not a hot path, and float32 would blur
+the sub-millimetre / sub-milliradian errors that good calibrations reach.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+METRIC_KEYS = ("dT", "dx", "dy", "dz", "rra_rad")
+TABLE_COLUMNS = (("dT", "ΔT"), ("dx", "Δx"), ("dy", "Δy"), ("dz", "Δz"), ("rra_rad", "RRA"))
+
+
+def pose_errors(T_pred, T_gt) -> dict[str, np.ndarray]:
+    """Per-frame errors. ``T_pred (N, 4, 4)``, ``T_gt (N, 4, 4)`` -> dict of ``(N,)`` float64 arrays."""
+    T_pred = np.asarray(T_pred, np.float64)
+    T_gt = np.asarray(T_gt, np.float64)
+    if T_pred.shape != T_gt.shape or T_pred.shape[-2:] != (4, 4) or T_pred.ndim != 3:
+        raise ValueError(f"T_pred and T_gt must both be (N, 4, 4), got {T_pred.shape} and {T_gt.shape}")
+    if not (np.all(np.isfinite(T_pred)) and np.all(np.isfinite(T_gt))):
+        raise ValueError("pose_errors got NaN or Inf poses")
+    diff = T_pred[:, :3, 3] - T_gt[:, :3, 3]
+    R_rel = np.swapaxes(T_pred[:, :3, :3], -1, -2) @ T_gt[:, :3, :3]
+    return {
+        "dT": np.linalg.norm(diff, axis=-1),
+        "dx": np.abs(diff[:, 0]),
+        "dy": np.abs(diff[:, 1]),
+        "dz": np.abs(diff[:, 2]),
+        "rra_rad": _geodesic_angle_np(R_rel),
+    }
+
+
+def _geodesic_angle_np(R: np.ndarray) -> np.ndarray:
+    """Angle of rotations ``(N, 3, 3)`` via ``atan2(‖axis·sin‖, cos)``, accurate at 0 and pi."""
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    skew = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+    sin = 0.5 * np.linalg.norm(skew, axis=-1)
+    return np.arctan2(sin, cos)
+
+
+def _means(errors: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, float]:
+    out = {k: float(np.mean(errors[k][sel])) if sel.any() else float("nan") for k in METRIC_KEYS}
+    out["rra_deg"] = float(np.degrees(out["rra_rad"]))
+    out["n"] = int(sel.sum())
+    return out
+
+
+def summarize(errors: dict[str, np.ndarray], groups: Sequence | np.ndarray | None = None, valid=None) -> dict:
+    """Means over frames: ``{"dT", "dx", "dy", "dz", "rra_rad", "rra_deg", "n"}``.
+
+    ``groups (N,)``: a label per frame (e.g. the scenario name); adds ``"groups": {label: means}``
+    in first-appearance order. ``valid (N,)`` bool drops frames (e.g. those :func:`scale_align`
+    discards) from every mean.
+    """
+    n = len(errors["dT"])
+    sel = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    if sel.shape != (n,):
+        raise ValueError(f"valid must be ({n},), got {sel.shape}")
+    out = _means(errors, sel)
+    if groups is not None:
+        labels = np.asarray(groups)
+        if labels.shape != (n,):
+            raise ValueError(f"groups must have one label per frame ({n},), got {labels.shape}")
+        order = list(dict.fromkeys(labels.tolist()))
+        out["groups"] = {str(g): _means(errors, sel & (labels == g)) for g in order}
+    return out
+
+
+def format_pose_table(rows: dict[str, dict], digits: int = 3, rra_unit: str = "rad") -> str:
+    """Markdown table in the paper's column order (ΔT, Δx, Δy, Δz, RRA) from ``{name: summary}``."""
+    if rra_unit not in ("rad", "deg"):
+        raise ValueError(f"rra_unit must be 'rad' or 'deg', got {rra_unit!r}")
+    cols = [(key, f"{label} (m)") for key, label in TABLE_COLUMNS[:-1]] + [(f"rra_{rra_unit}", f"RRA ({rra_unit})")]
+    head = ["Method"] + [label for _, label in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * len(cols)) + "|"]
+    for name, summary in rows.items():
+        missing = [k for k, _ in cols if k not in summary]
+        if missing:
+            raise ValueError(f"row {name!r} lacks {missing}")
+        lines.append("| " + " | ".join([name] + [f"{summary[k]:.{digits}f}" for k, _ in cols]) + " |")
+    return "\n".join(lines)
+
+
+def scale_align(T_pred_front_cams, T_gt_front_rear, rear_index: int = 0, min_norm_sq: float = 1e-6):
+    """Metric-scale alignment of a normalized-scale method (the paper's appendix), per frame.
+
+    ``T_pred_front_cams (N, K, 4, 4)``: predicted poses of the K trailer cameras in the CAM_FRONT
+    frame (row ``rear_index`` is CAM_BACK), up to an unknown scale; ``T_gt_front_rear (N, 4, 4)``.
+
+    The appendix fits ``s = t*ᵀt̂ / t̂ᵀt̂`` on the translation of ``T_F→B = T_B⁻¹ T_F`` (in this
+    project's notation ``T_rear_front``, the inverse of ``T_front_rear``); the fit is done on that
+    direction here. Rotations are kept; every trailer camera's translation is multiplied by s
+    (scaling a rigid transform's translation commutes with inverting it, so the scaled
+    ``T_front_j`` equal the appendix's scaled ``T_F→j`` inverted). Frames whose ``‖t̂‖²`` is below
+    ``min_norm_sq`` are flagged invalid (the appendix discards them) and keep s = 1.
+
+    Returns ``(T_aligned (N, K, 4, 4), s (N,), valid (N,) bool)``. To get world poses as in the
+    appendix, left-multiply by the ground-truth ``T_world_front``.
+    """
+    T_pred = np.asarray(T_pred_front_cams, np.float64)
+    T_gt = np.asarray(T_gt_front_rear, np.float64)
+    if T_pred.ndim != 4 or T_pred.shape[-2:] != (4, 4) or T_gt.shape != (T_pred.shape[0], 4, 4):
+        raise ValueError(f"expected (N, K, 4, 4) and (N, 4, 4), got {T_pred.shape} and {T_gt.shape}")
+    if not 0 <= rear_index < T_pred.shape[1]:
+        raise ValueError(f"rear_index {rear_index} outside [0, {T_pred.shape[1]})")
+    t_hat = _inv_translation(T_pred[:, rear_index])
+    t_star = _inv_translation(T_gt)
+    norm_sq = np.sum(t_hat * t_hat, axis=-1)
+    valid = norm_sq >= min_norm_sq
+    s = np.where(valid, np.sum(t_star * t_hat, axis=-1) / np.where(valid, norm_sq, 1.0), 1.0)
+    T_aligned = T_pred.copy()
+    T_aligned[..., :3, 3] *= s[:, None, None]
+    return T_aligned, s, valid
+
+
+def _inv_translation(T: np.ndarray) -> np.ndarray:
+    """Translation of ``inv(T)`` for rigid ``(N, 4, 4)``: ``-Rᵀ t``."""
+    return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
