@@ -244,3 +244,14 @@ def test_config_validation():
     with pytest.raises(ValueError, match="dtype"):
         get_config("tiny", dtype="float16")
     assert get_config("tiny", encoder="base").enc_width == 192
+
+
+def test_params_table_cli_prints_every_module(capsys):
+    from dcap_jax.params_table import main
+
+    main(["--preset", "tiny", "--no-cta"])
+    out = capsys.readouterr().out
+    counts = param_counts(get_config("tiny", use_cta=False))
+    assert f"| Camera Cross-Attention (CCA) | {counts['cca']:,} |" in out
+    assert "Temporal" not in out
+    assert f"| Trainable total | {counts['trainable']:,} |" in out
