@@ -38,14 +38,18 @@ BEST_METRIC = "val_dT"
 _ITEMS = ("state", "config")
 
 
-class _DropUnrankedSaveWarning(logging.Filter):
-    """Saves between evaluations carry no metrics on purpose; Orbax warns about each one."""
+class _DropExpectedOrbaxWarnings(logging.Filter):
+    """Orbax warns on every save without metrics (saves between evaluations have none, on
+    purpose) and on every read-only open (how runs are loaded for inference)."""
+
+    _EXPECTED = ("did not provide metrics", "read_only=True", "is read only")
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return "did not provide metrics" not in record.getMessage()
+        msg = record.getMessage()
+        return not any(e in msg for e in self._EXPECTED)
 
 
-logging.getLogger("absl").addFilter(_DropUnrankedSaveWarning())
+logging.getLogger("absl").addFilter(_DropExpectedOrbaxWarnings())
 
 
 class CheckpointError(RuntimeError):

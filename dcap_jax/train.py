@@ -105,6 +105,7 @@ class TrainConfig:
     keep_last: int = 3
     keep_best: int = 1
     max_eval_batches: int = 0  # 0 = the whole validation split
+    static_pose_prior: bool = True  # experiments.train starts the pose head at the static calibration
     distributed: bool = False  # call jax.distributed.initialize (multi-host)
 
     def validate(self) -> None:
@@ -176,6 +177,16 @@ def override(cfg: TrainConfig, assignments: Iterable[str]) -> TrainConfig:
             raise ValueError(f"override {key!r}: unknown field {parts[-1]!r}")
         node[parts[-1]] = value
     return TrainConfig.from_dict(d)
+
+
+def with_pose_prior(cfg: TrainConfig, T_front_rear: np.ndarray) -> TrainConfig:
+    """``cfg`` whose model starts from the pose ``T_front_rear`` (4, 4), e.g. the static calibration.
+
+    The refinement then learns the articulation-dependent correction instead of crawling ~15 m of
+    translation from the origin at lr 1e-4.
+    """
+    enc = np.asarray(geo.pose_to_encoding(jnp.asarray(T_front_rear, jnp.float32)), np.float64)
+    return dataclasses.replace(cfg, model={**cfg.model, "pose_prior": [round(float(v), 6) for v in enc]})
 
 
 def resolve_model_config(cfg: TrainConfig):
@@ -442,6 +453,79 @@ class SyntheticSource:
             yield {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
 
+class GrainSource:
+    """Batches of the exported benchmark (:func:`dcap_jax.data.make_source`) through Grain.
+
+    Training: one seeded global shuffle, reshuffled every epoch, this process's slice of it
+    (``shard_index`` of ``shard_count``), repeated and batched; the batch of global step ``k`` is
+    element ``k`` of that random-access dataset, so resuming at any step costs nothing.
+    Evaluation (``train=False``): dataset order, the last partial batch kept.
+
+    ``batch_size`` is global; each process yields ``batch_size // shard_count`` rows.
+    """
+
+    def __init__(
+        self,
+        root: str,
+        split: str,
+        batch_size: int,
+        image_size: tuple[int, int],
+        *,
+        train: bool = True,
+        seed: int = 0,
+        shard_index: int = 0,
+        shard_count: int = 1,
+        worker_count: int = 0,
+    ):
+        import grain
+
+        from dcap_jax import data
+
+        if batch_size % shard_count:
+            raise ValueError(f"batch_size {batch_size} is not divisible by the {shard_count} processes")
+        local = batch_size // shard_count
+        self.source = data.make_source(root, split, tuple(image_size))
+        ds = grain.MapDataset.source(self.source)
+        if train:
+            ds = ds.shuffle(seed=seed)
+        ds = ds[shard_index::shard_count]
+        if train:
+            self._steps = len(ds) // local
+            if self._steps < 1:
+                raise ValueError(f"{root} '{split}' shard {shard_index}/{shard_count} has {len(ds)} samples < {local}")
+            ds = ds.repeat(None).batch(local, drop_remainder=True)
+        else:
+            self._steps = -(-len(ds) // local)
+            ds = ds.batch(local, drop_remainder=False)
+        self._ds, self._train, self._workers = ds, train, worker_count
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self._steps
+
+    def epoch(self, epoch: int, start: int = 0) -> Iterator[dict]:
+        begin = epoch * self._steps if self._train else 0
+        it = self._ds[begin + start : begin + self._steps].to_iter_dataset()
+        if self._workers:
+            import grain
+            from absl import flags
+
+            # Grain's workers read absl flags, which nothing parses outside an absl app.
+            if not flags.FLAGS.is_parsed():
+                flags.FLAGS.mark_as_parsed()
+            it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=self._workers))
+        return iter(it)
+
+
+def benchmark_sources(cfg: TrainConfig, model_cfg: Any) -> tuple[GrainSource, GrainSource]:
+    """Train and validation sources of ``cfg.data`` for this process, at the model's image size."""
+    common = dict(image_size=model_cfg.image_size, shard_index=jax.process_index(),
+                  shard_count=jax.process_count(), worker_count=cfg.data.worker_count)
+    train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed, **common)
+    val_src = GrainSource(cfg.data.root, cfg.data.val_split, cfg.batch_size, train=False, **common)
+    return train_src, val_src
+
+
 # --------------------------------------------------------------------------------------------
 # Evaluation
 # --------------------------------------------------------------------------------------------
@@ -639,6 +723,44 @@ def train(
     if not val_metrics and val_source is not None:
         val_metrics = _evaluate(state, model_cfg, val_source, mesh, cfg)
     return TrainResult(state=state, run_dir=run_dir, val_metrics=val_metrics, resumed_from=resumed_from)
+
+
+def load_params(run_dir: str | os.PathLike, step: int | str = "best") -> tuple[Any, Any, TrainConfig, int]:
+    """Parameters of a run's checkpoint, rebuilt from the config stored inside it.
+
+    Args:
+      run_dir: a run folder written by :func:`train`.
+      step: ``"best"`` (lowest validation ΔT; the latest when no step was evaluated), ``"latest"``
+        or a step number.
+
+    Returns:
+      ``(params, model_cfg, train_cfg, step)``; params live on the default device.
+    """
+    from dcap_jax.models import dcap
+
+    ckpt = RunCheckpointer(run_dir, read_only=True, async_save=False)
+    try:
+        steps = ckpt.all_steps()
+        if not steps:
+            raise FileNotFoundError(f"{ckpt.directory} holds no checkpoint")
+        if step == "best":
+            step = ckpt.best_step() or ckpt.latest_step()
+        elif step == "latest":
+            step = ckpt.latest_step()
+        elif step not in steps:
+            raise ValueError(f"step {step!r} is not among the kept checkpoints {steps} of {run_dir}")
+        record = ckpt.read_config(step)
+        train_cfg = TrainConfig.from_dict(record["train"])
+        model_cfg = dcap.get_config(train_cfg.model_preset, **record["model"])
+        # The optimizer state's structure does not depend on the schedule's horizon.
+        spec = StepSpec(model=model_cfg, optim=train_cfg.optim, loss=train_cfg.loss, total_steps=0)
+        images, ego, valid, _ = dcap.example_inputs(model_cfg, abstract=True)
+        example = {"images": images, "ego_motion": ego, "history_valid": valid}
+        abstract = jax.eval_shape(functools.partial(create_train_state, spec, seed=0), example)
+        state = ckpt.restore(step, abstract)
+    finally:
+        ckpt.close()
+    return state.params, model_cfg, train_cfg, int(step)
 
 
 def _evaluate(state: TrainState, model_cfg, source: BatchSource | None, mesh: Mesh, cfg: TrainConfig) -> dict:

@@ -43,3 +43,15 @@ def predict(T_static: np.ndarray, num_frames: int) -> np.ndarray:
     if T_static.shape != (4, 4):
         raise ValueError(f"T_static must be (4, 4), got {T_static.shape}")
     return np.broadcast_to(T_static, (num_frames, 4, 4)).copy()
+
+
+def static_calibration_from_export(root: str, split: str = "train") -> np.ndarray:
+    """:func:`static_calibration` over the frames of ``split`` of an exported benchmark. ``-> (4, 4)``."""
+    from articulated_sim.nuscenes import reader
+    from dcap_jax import data
+
+    index = reader.load_frame_index(root, check=False)
+    rows = index.frames_of(data.split_scenes(root, split))
+    if rows.size == 0:
+        raise ValueError(f"{root}: split {split!r} has no frames to calibrate on")
+    return static_calibration(index.T_front_rear[rows], index.articulation[rows])

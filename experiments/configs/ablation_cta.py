@@ -1,0 +1,18 @@
+"""Ablation (paper Table 2 / Tables 3-6): dCAP with use_cca=False, use_cta=True, otherwise the default run.
+
+Run:
+    python -m experiments.train --config ablation_cta
+
+Expected: like default.py (about 10 minutes on 2 CPU cores); prints the pose table with the row
+"dCAP (w/o CCA, w/ CTA)" next to Static Calibration. Compare the four
+ablation runs with `python -m experiments.eval --run runs/ablation_cta`.
+"""
+
+import dataclasses
+
+from experiments.configs import default
+
+
+def get_config():
+    cfg = default.get_config()
+    return dataclasses.replace(cfg, name="ablation_cta", model={**cfg.model, "use_cca": False, "use_cta": True})

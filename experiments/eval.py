@@ -1,0 +1,101 @@
+"""Evaluate a training run on a split and print the paper's pose table next to static calibration.
+
+    make eval RUN=runs/default                 # latest checkpoint, validation split
+    python -m experiments.eval --run runs/default --step best --split val
+
+Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
+for "Static Calibration" and the run's dCAP variant, then the same per maneuver, and writes
+``<run>/eval_<split>_<step>.json`` and ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from dcap_jax import metrics
+from dcap_jax import train as tr
+from dcap_jax.baselines import static
+from dcap_jax.checkpoint import write_json_atomic
+
+log = logging.getLogger("experiments.eval")
+
+
+def variant_name(model_cfg) -> str:
+    """The paper's row label of a dCAP ablation, e.g. ``dCAP (w/ CCA, w/o CTA)``."""
+    cca = "w/" if model_cfg.use_cca else "w/o"
+    cta = "w/" if model_cfg.use_cta else "w/o"
+    return f"dCAP ({cca} CCA, {cta} CTA)"
+
+
+def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0) -> dict:
+    """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset.
+
+    Returns ``{"step", "split", "rows": {name: summary}, "by_maneuver": {name: {maneuver: summary}},
+    "table", "maneuver_table"}``; also written to ``<run_dir>/eval_<split>_<step>.{json,md}``.
+    """
+    params, model_cfg, cfg, step = tr.load_params(run_dir, step)
+    split = split or cfg.data.val_split
+    mesh = tr.make_mesh()
+    params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
+    source = tr.GrainSource(cfg.data.root, split, cfg.batch_size, model_cfg.image_size, train=False)
+    pred = tr.predict_source(params, model_cfg, source, mesh, max_batches)
+    T_static = static.static_calibration_from_export(cfg.data.root, cfg.data.train_split)
+    names = np.asarray(source.source.maneuver_names)[pred["maneuver"]]
+    errors = {
+        "Static Calibration": metrics.pose_errors(static.predict(T_static, len(pred["T_gt"])), pred["T_gt"]),
+        variant_name(model_cfg): metrics.pose_errors(pred["T_pred"], pred["T_gt"]),
+    }
+    summaries = {name: metrics.summarize(e, groups=names) for name, e in errors.items()}
+    rows = {name: {k: v for k, v in s.items() if k != "groups"} for name, s in summaries.items()}
+    by_maneuver = {name: s["groups"] for name, s in summaries.items()}
+    maneuver_rows = {f"{name} / {m}": s for name, groups in by_maneuver.items() for m, s in groups.items()}
+    result = {
+        "run": str(run_dir),
+        "step": step,
+        "split": split,
+        "num_frames": int(len(pred["T_gt"])),
+        "rows": rows,
+        "by_maneuver": by_maneuver,
+        "table": metrics.format_pose_table(rows),
+        "maneuver_table": metrics.format_pose_table(maneuver_rows),
+    }
+    out = Path(run_dir) / f"eval_{split}_{step}"
+    write_json_atomic(out.with_suffix(".json"), result)
+    tmp = out.with_name(f".{out.name}.md.tmp")
+    tmp.write_text(result["table"] + "\n\n" + result["maneuver_table"] + "\n")
+    os.replace(tmp, out.with_suffix(".md"))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True, help="run folder, e.g. runs/default")
+    parser.add_argument("--step", default="latest", help="'latest', 'best' or a step number")
+    parser.add_argument("--split", default=None, help="dataset split (default: the run's validation split)")
+    parser.add_argument("--max-batches", type=int, default=0, help="evaluate only this many batches (0: all)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    if not os.path.isdir(args.run):
+        parser.error(f"run folder {args.run} does not exist")
+    step = int(args.step) if args.step.isdigit() else args.step
+    if step not in ("latest", "best") and not isinstance(step, int):
+        parser.error(f"--step must be 'latest', 'best' or a number, got {args.step!r}")
+    result = evaluate_run(args.run, step, args.split, args.max_batches)
+    print(f"\n{args.run} step {result['step']}, split '{result['split']}' ({result['num_frames']} frames)\n")
+    print(result["table"])
+    print()
+    print(result["maneuver_table"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
