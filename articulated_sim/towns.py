@@ -22,8 +22,13 @@ Guarantees (checked by tests/articulated_sim/test_towns.py):
 Geoms follow :class:`articulated_sim.types.Geoms`: boxes (roads, markings, sidewalks, buildings,
 barriers), capsules (poles, trunks), ellipsoids (canopies, bushes) and one ground plane; no
 cylinders. Unused slots up to ``TownConfig.max_geoms`` are padding: alpha 0, zero size, parked
-far below the ground. Texture ids follow the renderer's table: 0 plain, 1 asphalt/noise,
-2 dashed lane marking (dashes along the box's local x), 3 facade windows, 4 grass.
+far below the ground. Texture ids follow the renderer's table (``render.TEXTURE_IDS``): 0 plain,
+1 asphalt, 2 dashed marking (dashes along the box's local x), 3 facade, 4 grass, 5 paving tiles
+(sidewalks), 6 zebra (crosswalks; stripes along local x, which runs across the street).
+
+All leaves are NumPy arrays (host-built; the renderer dispatches on ``geoms.type`` at trace time
+and ``render.build_accel`` preprocesses ``town.geoms`` on the host). ``jnp.asarray`` them, or pass
+them to jit, where needed.
 
 Heights: the ground plane is z = 0, road tops 0.02 m (the path road 0.024 m so it wins where roads
 overlap), markings 0.01 m above their road, sidewalks 0.15 m (a curb).
@@ -55,7 +60,8 @@ LAYER_ID = {name: i for i, name in enumerate(MAP_LAYERS)}
 LANE_VEHICLE = 0
 LANE_SIDEWALK = 1
 
-TEX_PLAIN, TEX_ASPHALT, TEX_DASHED, TEX_FACADE, TEX_GRASS = 0, 1, 2, 3, 4
+# Ids of articulated_sim.render.TEXTURE_IDS (the renderer's table).
+TEX_PLAIN, TEX_ASPHALT, TEX_DASHED, TEX_FACADE, TEX_GRASS, TEX_TILES, TEX_ZEBRA = 0, 1, 2, 3, 4, 5, 6
 
 _MJ_PLANE, _MJ_SPHERE, _MJ_CAPSULE, _MJ_ELLIPSOID, _MJ_BOX = 0, 2, 3, 4, 6
 
@@ -583,6 +589,8 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
             ks = np.arange(math.floor((omin - o0 - phase) / pre.grid_spacing), math.ceil((omax - o0) / pre.grid_spacing) + 1)
             for kk in ks:
                 off = o0 + phase + kk * pre.grid_spacing
+                if not omin + 10.0 < off < omax - 10.0:
+                    continue
                 line = np.stack([np.linspace(cmin, cmax, 2) * axis[0] + off * other[0],
                                  np.linspace(cmin, cmax, 2) * axis[1] + off * other[1]], -1)
                 line = _resample(line, 1.0)
@@ -622,7 +630,7 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
                     seg = edge[s0:s1]
                     r = _chain_rects(seg, _breakpoints(seg, tol=0.3), 0.5 * sw)
                     walk_rects.append(r)
-                    b.flat(r, _CURB, _CURB, (0.62, 0.61, 0.58), "sidewalk", TEX_ASPHALT, "walkway")
+                    b.flat(r, _CURB, _CURB, (0.62, 0.61, 0.58), "sidewalk", TEX_TILES, "walkway")
                     walk = seg if side > 0 else seg[::-1]
                     b.lane(walk, sw, LANE_SIDEWALK, line is road_c, side < 0)
     walk_all = np.concatenate(walk_rects) if walk_rects else np.zeros((0, 5))
@@ -637,7 +645,7 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
                     d = line[min(j + 1, len(line) - 1)] - line[max(j - 1, 0)]
                     yaw = math.atan2(d[1], d[0]) + 0.5 * math.pi
                     r = np.array([[line[j, 0], line[j, 1], hw, 1.5, yaw]])
-                    b.flat(r, _ROAD_TOP + _MARK_THICK, 2 * _MARK_THICK, white, "crosswalk", TEX_DASHED, "ped_crossing")
+                    b.flat(r, _ROAD_TOP + _MARK_THICK, 2 * _MARK_THICK, white, "crosswalk", TEX_ZEBRA, "ped_crossing")
 
     # Everything below stands up: keep it off roads, sidewalks and the truck's swept area. Candidates
     # are drawn first, then accepted nearest-to-the-path first under per-category shares of the
@@ -670,13 +678,15 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
                 s += w + rng.uniform(*pre.building_gap)
         if pre.pole_spacing > 0:
             for side in (-1, 1):
-                pole_off = max(hw + max(pre.sidewalk_width - 0.5, 0.8), pre.apron + 0.5 if line is road_c else 0.0)
+                # Poles and street trees stand on the sidewalk's outer part, clear of pedestrians
+                # walking its middle.
+                pole_off = max(hw + max(pre.sidewalk_width - 0.3, 0.8), pre.apron + 0.5 if line is road_c else 0.0)
                 edge = _offset(line, side * pole_off)
                 for i in range(int(rng.uniform(0, pre.pole_spacing)), len(edge), int(pre.pole_spacing)):
                     poles.append((dist_to_path(edge[i]), edge[i]))
         if pre.tree_spacing > 0:
             for side in (-1, 1):
-                edge = _offset(line, side * (hw + max(pre.sidewalk_width, 2.0) * 0.7))
+                edge = _offset(line, side * (hw + (pre.sidewalk_width - 0.4 if pre.sidewalk_width > 0 else 1.5)))
                 for i in range(int(rng.uniform(0, pre.tree_spacing)), len(edge), int(pre.tree_spacing)):
                     p = edge[i]
                     trees.append((dist_to_path(p), p, rng.uniform(2.0, 3.5), rng.uniform(1.5, 2.5), rng.uniform(0, np.pi),
@@ -755,14 +765,14 @@ def _finish(b: _Builder, config: TownConfig, name: str, bounds: np.ndarray) -> T
         return np.concatenate([arr, np.broadcast_to(fill, (pad,) + arr.shape[1:])]) if pad else arr
 
     geoms = Geoms(
-        type=jnp.asarray(padded("type", _MJ_BOX), jnp.int32),
-        size=jnp.asarray(padded("size", np.zeros(3)), jnp.float32),
-        pos=jnp.asarray(padded("pos", np.array([0.0, 0.0, _PAD_Z])), jnp.float32),
-        mat=jnp.asarray(padded("mat", np.eye(3)), jnp.float32),
-        rgba=jnp.asarray(padded("rgba", np.zeros(4)), jnp.float32),
-        seg=jnp.asarray(padded("seg", SEG_ID["void"]), jnp.int32),
-        instance=jnp.full((G,), -1, jnp.int32),
-        texture=jnp.asarray(padded("texture", 0), jnp.int32),
+        type=np.asarray(padded("type", _MJ_BOX), np.int32),
+        size=np.asarray(padded("size", np.zeros(3)), np.float32),
+        pos=np.asarray(padded("pos", np.array([0.0, 0.0, _PAD_Z])), np.float32),
+        mat=np.asarray(padded("mat", np.eye(3)), np.float32),
+        rgba=np.asarray(padded("rgba", np.zeros(4)), np.float32),
+        seg=np.asarray(padded("seg", SEG_ID["void"]), np.int32),
+        instance=np.full((G,), -1, np.int32),
+        texture=np.asarray(padded("texture", 0), np.int32),
     )
     # Vehicle lanes of the path road first, then side streets, then sidewalks; extra lanes are dropped.
     order = sorted(range(len(b.lanes)), key=lambda i: (b.lanes[i][2], not b.lanes[i][3]))[:L]
@@ -781,17 +791,17 @@ def _finish(b: _Builder, config: TownConfig, name: str, bounds: np.ndarray) -> T
         xy[j] = np.stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])], -1)
         length[j], width[j], kind[j], on_path[j], forward[j], valid[j] = s[-1], w, k, op, fw, True
     lanes = RoadNetwork(
-        lane_xy=jnp.asarray(xy, jnp.float32), length=jnp.asarray(length, jnp.float32),
-        width=jnp.asarray(width, jnp.float32), kind=jnp.asarray(kind), on_path=jnp.asarray(on_path),
-        forward=jnp.asarray(forward), valid=jnp.asarray(valid),
+        lane_xy=np.asarray(xy, np.float32), length=np.asarray(length, np.float32),
+        width=np.asarray(width, np.float32), kind=np.asarray(kind), on_path=np.asarray(on_path),
+        forward=np.asarray(forward), valid=np.asarray(valid),
     )
     rects = np.asarray(b.rects).reshape(-1, 5)
     rects_m = MapRects(
-        center=jnp.asarray(rects[:, :2], jnp.float32), half=jnp.asarray(rects[:, 2:4], jnp.float32),
-        yaw=jnp.asarray(rects[:, 4], jnp.float32), layer=jnp.asarray(np.asarray(b.rect_layer, np.int32)),
-        valid=jnp.ones(len(rects), bool),
+        center=np.asarray(rects[:, :2], np.float32), half=np.asarray(rects[:, 2:4], np.float32),
+        yaw=np.asarray(rects[:, 4], np.float32), layer=np.asarray(np.asarray(b.rect_layer, np.int32)),
+        valid=np.ones(len(rects), bool),
     )
-    return Town(geoms=geoms, lanes=lanes, map_rects=rects_m, bounds=jnp.asarray(bounds, jnp.float32), name=name)
+    return Town(geoms=geoms, lanes=lanes, map_rects=rects_m, bounds=np.asarray(bounds, np.float32), name=name)
 
 
 def num_geoms(town: Town) -> int:
