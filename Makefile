@@ -15,6 +15,10 @@ $(STAMP): pyproject.toml
 train: $(STAMP)
 	$(PY) -m experiments.train
 
+RUN ?= runs/default
+eval: $(STAMP)
+	$(PY) -m experiments.eval --run $(RUN)
+
 test: $(STAMP)
 	$(PY) -m pytest tests
 

@@ -122,3 +122,15 @@ class DynamicCalibrator:
         self.state, pose_enc = calibrator_step(cfg, self.params, self.state, frame, ego, mask)
         self.last_pose_enc = np.asarray(pose_enc)
         return np.asarray(geometry.encoding_to_pose(pose_enc[-1]))
+
+
+def load_calibrator(run_dir: str, step: int | str = "best") -> DynamicCalibrator:
+    """The streaming calibrator of a training run's checkpoint (``"best"``, ``"latest"`` or a step).
+
+    The network is rebuilt from the config stored inside the checkpoint, so this needs only the
+    run folder, not the config file that trained it.
+    """
+    from dcap_jax.train import load_params
+
+    params, model_cfg, _, _ = load_params(run_dir, step)
+    return DynamicCalibrator(model_cfg, params)

@@ -196,3 +196,52 @@ def test_data_parallel_on_four_devices_matches_one(uninterrupted, tmp_path):
     # 6 validation samples in batches of 3 on 4 devices: padded, then the padding dropped.
     assert val["val_n"] == 6
     assert val["val_dT"] == pytest.approx(expected.val_metrics["val_dT"], rel=1e-3)
+
+
+def test_load_calibrator_rebuilds_the_trained_model(uninterrupted):
+    from dcap_jax.calibrator import load_calibrator
+
+    result, _ = uninterrupted
+    calib = load_calibrator(str(result.run_dir), step="latest")
+    assert calib.cfg == result.state.spec.model
+    for a, b in zip(_leaves(calib.params), _leaves(result.state.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="not among the kept checkpoints"):
+        load_calibrator(str(result.run_dir), step=1)
+
+
+@pytest.fixture(scope="module")
+def export_root(tmp_path_factory):
+    from articulated_sim.nuscenes import synthetic
+
+    root = tmp_path_factory.mktemp("export") / "mini"
+    synthetic.write_synthetic_dataset(str(root), num_scenes=3, num_frames=6)
+    return str(root)
+
+
+def _ids(batch) -> list[tuple[int, int]]:
+    return list(zip(batch["scene_index"].tolist(), batch["frame_index"].tolist()))
+
+
+def test_grain_source_order_is_a_function_of_the_step(export_root):
+    src = tr.GrainSource(export_root, "all", 4, IMAGE, seed=5)
+    again = tr.GrainSource(export_root, "all", 4, IMAGE, seed=5)
+    n = len(src.source)
+    assert src.steps_per_epoch == n // 4
+    epochs = [[_ids(b) for b in src.epoch(e)] for e in range(2)]
+    assert epochs[0] != epochs[1], "the order must change between epochs"
+    assert [_ids(b) for b in again.epoch(1, start=1)] == epochs[1][1:]
+    assert len(set(sum(epochs[0], []))) == 4 * src.steps_per_epoch  # no sample twice in an epoch
+    batch = next(src.epoch(0))
+    assert batch["images"].shape == (4, 3, 6) + IMAGE + (3,) and batch["images"].dtype == np.uint8
+
+    halves = [tr.GrainSource(export_root, "all", 4, IMAGE, seed=5, shard_index=i, shard_count=2) for i in (0, 1)]
+    rows = [_ids(next(h.epoch(0))) for h in halves]
+    assert all(len(r) == 2 for r in rows) and not set(rows[0]) & set(rows[1])
+
+
+def test_grain_eval_source_keeps_every_frame(export_root):
+    src = tr.GrainSource(export_root, "val", 4, IMAGE, train=False)
+    seen = sum((_ids(b) for b in src.epoch(0)), [])
+    assert len(seen) == len(src.source) == len(set(seen))
+    assert src.steps_per_epoch == -(-len(src.source) // 4)
