@@ -32,9 +32,20 @@ MJ_TO_CV = jnp.diag(jnp.array([1.0, -1.0, -1.0]))
 _EPS = 1e-12
 
 
+def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
+    """Euclidean norm whose gradient at the zero vector is zero instead of NaN.
+
+    ``jnp.linalg.norm`` differentiates to ``x / |x| = 0 / 0`` at the origin, and the NaN survives
+    any later ``maximum``/``where`` (``0 * NaN = NaN``). Identity rotations sit exactly there.
+    """
+    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
 def quat_normalize(q: jax.Array) -> jax.Array:
     """Unit quaternion with non-negative w. ``(..., 4) -> (..., 4)``."""
-    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    q = q / jnp.maximum(safe_norm(q, keepdims=True), _EPS)
     return jnp.where(q[..., :1] < 0, -q, q)
 
 
@@ -60,7 +71,7 @@ def quat_conj(q: jax.Array) -> jax.Array:
 
 def quat_to_mat(q: jax.Array) -> jax.Array:
     """Rotation matrix of a (not necessarily unit) quaternion. ``(..., 4) -> (..., 3, 3)``."""
-    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    q = q / jnp.maximum(safe_norm(q, keepdims=True), _EPS)
     w, x, y, z = jnp.moveaxis(q, -1, 0)
     return jnp.stack(
         [
@@ -99,7 +110,7 @@ def mat_to_quat(R: jax.Array) -> jax.Array:
 
 def axis_angle_to_quat(axis_angle: jax.Array) -> jax.Array:
     """Quaternion of a rotation vector (axis * angle). ``(..., 3) -> (..., 4)``."""
-    angle = jnp.linalg.norm(axis_angle, axis=-1, keepdims=True)
+    angle = safe_norm(axis_angle, keepdims=True)
     # sinc keeps the small-angle limit exact and differentiable at zero.
     half = 0.5 * angle
     xyz = axis_angle * 0.5 * jnp.sinc(half / jnp.pi)
@@ -109,7 +120,7 @@ def axis_angle_to_quat(axis_angle: jax.Array) -> jax.Array:
 def quat_to_axis_angle(q: jax.Array) -> jax.Array:
     """Rotation vector of a quaternion, angle in [0, pi]. ``(..., 4) -> (..., 3)``."""
     q = quat_normalize(q)
-    s = jnp.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    s = safe_norm(q[..., 1:], keepdims=True)
     angle = 2.0 * jnp.arctan2(s, q[..., :1])
     scale = jnp.where(s > 1e-9, angle / jnp.maximum(s, 1e-12), 2.0)
     return q[..., 1:] * scale
@@ -200,7 +211,7 @@ def rotation_angle(R_a: jax.Array, R_b: jax.Array) -> jax.Array:
     precision near zero, which is exactly where good calibrations live. ``(..., 3, 3) x2 -> (...)``.
     """
     q = mat_to_quat(jnp.swapaxes(R_a, -1, -2) @ R_b)
-    return 2.0 * jnp.arctan2(jnp.linalg.norm(q[..., 1:], axis=-1), jnp.abs(q[..., 0]))
+    return 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
 
 
 def planar_pose(x: jax.Array, y: jax.Array, yaw: jax.Array, z: jax.Array | float = 0.0) -> jax.Array:

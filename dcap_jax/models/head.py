@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from dcap_jax import geometry
 from dcap_jax.models.layers import Dtype, Mlp
 
 POSE_DIM = 7  # [tx, ty, tz, qw, qx, qy, qz], see dcap_jax.geometry
@@ -30,6 +31,5 @@ def activate_pose(raw: jax.Array) -> jax.Array:
     make the output discontinuous. Losses and metrics treat ``q`` and ``-q`` as equal.
     """
     q = raw[..., 3:7]
-    # A floor on the norm (not an epsilon inside it) keeps a well-defined gradient for any q.
-    q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-6)
+    q = q / jnp.maximum(geometry.safe_norm(q, keepdims=True), 1e-6)
     return jnp.concatenate([raw[..., :3], q], axis=-1)
