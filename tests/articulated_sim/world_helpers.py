@@ -40,10 +40,14 @@ def circle_path(radius: float = 30.0, n: int = 200) -> np.ndarray:
 def kinematic_trajectory(path_xy: np.ndarray, speed: float = 5.0, frames: int = 60, dt: float = 0.1,
                          truck: TruckFootprint = TruckFootprint()) -> Trajectory:
     """Tractor rear axle along ``path_xy`` at constant ``speed``; trailer by the kinematic model."""
-    fine = _resample(np.asarray(path_xy, np.float64), 0.05)
-    t_fine = _tangents(fine)
-    psi_f = np.unwrap(np.arctan2(t_fine[:, 1], t_fine[:, 0]))
+    path = np.asarray(path_xy, np.float64)
+    fine = _resample(path, 0.05)
     s_f = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
+    # Headings at the path's vertices, interpolated in arclength: the yaw rate is then smooth
+    # (exact on a finely sampled circle) rather than stepping at every polyline vertex.
+    t_v = _tangents(path)
+    s_v = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    psi_f = np.interp(s_f * s_v[-1] / max(s_f[-1], 1e-9), s_v, np.unwrap(np.arctan2(t_v[:, 1], t_v[:, 0])))
     L2, M = truck.kingpin_to_axle, truck.hitch_offset
     psi_tr = np.empty_like(psi_f)
     psi_tr[0] = psi_f[0]

@@ -1,0 +1,81 @@
+"""GNSS-IMU: noiseless readings follow the kinematics (incl. lever arm), noise has the stated size."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from articulated_sim import gnss
+from world_helpers import circle_path, kinematic_trajectory
+
+R, V = 30.0, 6.0
+# One compiled function per config, shared by the tests.
+simulate = jax.jit(gnss.simulate_gnss_imu, static_argnames="config")
+
+
+@pytest.fixture(scope="module")
+def circle():
+    # Steady left turn; after ~60 frames the trailer has settled to a constant articulation.
+    return kinematic_trajectory(circle_path(R, n=1500), speed=V, frames=250)
+
+
+def test_noiseless_readings_match_circular_motion(circle):
+    cfg = gnss.GnssImuConfig().noiseless()
+    out = simulate(circle, jax.random.key(0), config=cfg)
+    w = V / R
+    sl = slice(20, -20)  # away from the differentiation edges and the start
+    tr = out.tractor
+    np.testing.assert_allclose(np.asarray(tr.gyro)[sl, 2], w, rtol=0.02)
+    np.testing.assert_allclose(np.asarray(tr.gyro)[sl, :2], 0.0, atol=1e-6)
+    # Antenna 2 m ahead of the rear axle on a circle about a center at (0, R) in the tractor frame:
+    # a = w^2 (center - antenna) = w^2 (-2, R), plus the reaction to gravity.
+    f = np.asarray(tr.accel)[sl]
+    np.testing.assert_allclose(f[:, 0], -2.0 * w * w, atol=0.01)
+    np.testing.assert_allclose(f[:, 1], R * w * w, rtol=0.03)
+    np.testing.assert_allclose(f[:, 2], gnss.GRAVITY, atol=1e-3)
+    T_unit, _ = gnss.unit_mounts(cfg)
+    want = np.asarray(circle.T_world_tractor @ T_unit)[:, :3, 3]
+    np.testing.assert_allclose(np.asarray(tr.position), want, atol=1e-5)
+    yaw = np.arctan2(np.asarray(circle.T_world_tractor)[:, 1, 0], np.asarray(circle.T_world_tractor)[:, 0, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(tr.heading) - yaw))), 0.0, atol=1e-5)
+    # The trailer unit turns with the trailer: same yaw rate once settled, its own heading.
+    tl = out.trailer
+    np.testing.assert_allclose(np.asarray(tl.gyro)[80:-20, 2], w, rtol=0.05)
+    tyaw = np.arctan2(np.asarray(circle.T_world_trailer)[:, 1, 0], np.asarray(circle.T_world_trailer)[:, 0, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(tl.heading) - tyaw))), 0.0, atol=1e-5)
+    assert np.abs(np.asarray(tl.heading - tr.heading)[100]) > 0.1  # articulated: headings differ
+
+
+def test_noise_magnitudes_and_seeding(circle):
+    cfg = gnss.GnssImuConfig()
+    truth = simulate(circle, jax.random.key(0), config=cfg.noiseless())
+    a = simulate(circle, jax.random.key(1), config=cfg)
+    b = simulate(circle, jax.random.key(1), config=cfg)
+    c = simulate(circle, jax.random.key(2), config=cfg)
+    np.testing.assert_array_equal(np.asarray(a.tractor.position), np.asarray(b.tractor.position))
+    assert not np.array_equal(np.asarray(a.tractor.position), np.asarray(c.tractor.position))
+    for unit in ("tractor", "trailer"):
+        n, t = getattr(a, unit), getattr(truth, unit)
+        dp = np.asarray(n.position - t.position)
+        assert 0.016 < dp.std() < 0.024
+        dh = np.angle(np.exp(1j * np.asarray(n.heading - t.heading)))
+        assert math.radians(1.6) < dh.std() < math.radians(2.4)
+        # Gyro error = recorded bias + white noise of the stated size.
+        dg = np.asarray(n.gyro - t.gyro - n.gyro_bias)
+        assert 0.004 < dg.std() < 0.006
+        da = np.asarray(n.accel - t.accel - n.accel_bias)
+        assert 0.04 < da.std() < 0.06
+        # The bias wanders like a random walk: its spread grows with time.
+        assert np.abs(np.diff(np.asarray(n.gyro_bias), axis=0)).mean() > 0
+    assert not np.allclose(np.asarray(a.tractor.position - truth.tractor.position),
+                           np.asarray(a.trailer.position - truth.trailer.position))
+
+
+def test_jit_and_bad_input(circle):
+    out = simulate(circle, jax.random.key(0), config=gnss.GnssImuConfig())
+    assert out.tractor.accel.shape == (250, 3) and np.all(np.isfinite(np.asarray(out.trailer.accel)))
+    with pytest.raises(ValueError, match="heading_std"):
+        gnss.simulate_gnss_imu(circle, jax.random.key(0), gnss.GnssImuConfig(heading_std=-1.0))
+    with pytest.raises(ValueError, match="3 frames"):
+        gnss.simulate_gnss_imu(jax.tree.map(lambda x: x[:2], circle), jax.random.key(0))
