@@ -245,3 +245,16 @@ def test_grain_eval_source_keeps_every_frame(export_root):
     seen = sum((_ids(b) for b in src.epoch(0)), [])
     assert len(seen) == len(src.source) == len(set(seen))
     assert src.steps_per_epoch == -(-len(src.source) // 4)
+
+
+@pytest.mark.parametrize("name", ["default", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full"])
+def test_experiment_configs_load_and_describe_themselves(name):
+    from experiments import configs
+
+    cfg = configs.load(name)
+    model_cfg = tr.resolve_model_config(cfg)
+    module = __import__(f"experiments.configs.{name}", fromlist=["get_config"])
+    assert "Run" in module.__doc__ and "experiments.train" in module.__doc__ and "Expect" in module.__doc__
+    if name.startswith("ablation_"):
+        flags = name.removeprefix("ablation_")
+        assert (model_cfg.use_cca, model_cfg.use_cta) == ("cca" in flags, "cta" in flags)

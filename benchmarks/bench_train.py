@@ -1,0 +1,87 @@
+"""Training throughput: compile time and steady-state steps/s of `train_step` on synthetic batches.
+
+    python -m benchmarks.bench_train                       # the default config's model
+    python -m benchmarks.bench_train --config ablation_none --steps 30 --batch-size 8
+
+Prints the machine header and a markdown row (config, devices, batch, image size, compile s,
+steps/s, samples/s; median over repeats), then the same as one JSON line, with the host time to
+build a batch. Batches are synthetic (no
+disk), so this isolates the device; `make train` adds JPEG decoding on top.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from benchmarks import common
+from dcap_jax import train as tr
+from experiments import configs
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="default")
+    parser.add_argument("--batch-size", type=int, default=None, help="global batch (default: the config's)")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per repeat")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+
+    cfg = configs.load(args.config)
+    batch_size = args.batch_size or cfg.batch_size
+    model_cfg = tr.resolve_model_config(cfg)
+    spec = tr.StepSpec(model=model_cfg, optim=cfg.optim, loss=cfg.loss, total_steps=1000)
+    mesh = tr.make_mesh()
+    source = tr.SyntheticSource(batch_size * 4, batch_size, model_cfg.image_size, seed=0)
+    t0 = time.perf_counter()
+    host_batches = list(source.epoch(0))
+    t_host = (time.perf_counter() - t0) / len(host_batches)
+    batches = [tr.shard_batch(b, mesh) for b in host_batches]
+    example = {k: v[:1] for k, v in host_batches[0].items() if k in tr.BATCH_KEYS}
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    state = jax.device_put(tr.init_state_jit(spec, example, 0), replicated)
+
+    t0 = time.perf_counter()
+    state, m = tr.train_step_jit(state, batches[0], jax.random.PRNGKey(0))
+    jax.block_until_ready(m)
+    t_compile = time.perf_counter() - t0
+
+    rates = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        for i in range(args.steps):
+            state, m = tr.train_step_jit(state, batches[i % len(batches)], jax.random.PRNGKey(i))
+        jax.block_until_ready(m)
+        rates.append(args.steps / (time.perf_counter() - t0))
+    sps = statistics.median(rates)
+    print(common.header("train_step throughput"))
+    print("| config | devices | batch | image | compile (s) | steps/s | samples/s |")
+    print("|---|---:|---:|---|---:|---:|---:|")
+    print(f"| {args.config} | {jax.device_count()} | {batch_size} | {model_cfg.image_size[0]}x{model_cfg.image_size[1]} "
+          f"| {t_compile:.1f} | {sps:.2f} | {sps * batch_size:.1f} |")
+    print(json.dumps({
+        "bench": "train_step",
+        "config": args.config,
+        "machine": common.machine(),
+        "devices": jax.device_count(),
+        "platform": jax.devices()[0].platform,
+        "batch_size": batch_size,
+        "image_size": list(model_cfg.image_size),
+        "use_cca": model_cfg.use_cca,
+        "use_cta": model_cfg.use_cta,
+        "frozen_encoder": model_cfg.frozen_encoder,
+        "compile_s": round(t_compile, 2),
+        "steps_per_s": round(sps, 3),
+        "samples_per_s": round(sps * batch_size, 2),
+        "host_batch_s": round(t_host, 4),
+        "loss_finite": bool(np.isfinite(float(m["loss"]))),
+    }))
+
+
+if __name__ == "__main__":
+    main()
