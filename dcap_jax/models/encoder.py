@@ -46,9 +46,9 @@ class Encoder(nn.Module):
         dt = dtype_of(cfg.dtype)
         n, s, h, w, _ = images.shape
         d = cfg.enc_width
-        block = lambda name: Block(  # noqa: E731
-            cfg.enc_heads, cfg.enc_mlp_ratio, cfg.enc_qk_norm, cfg.ls_init, dt, cfg.attention_impl, name=name
-        )
+
+        def block(name: str) -> Block:
+            return Block(cfg.enc_heads, cfg.enc_mlp_ratio, cfg.enc_qk_norm, cfg.ls_init, dt, cfg.attention_impl, name=name)
 
         x = (images - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
         x = x.reshape(n * s, h, w, 3).astype(dt)

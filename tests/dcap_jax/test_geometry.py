@@ -114,13 +114,13 @@ def test_axis_angle_conversions_match_scipy():
     ids=["axis_angle_to_quat@0", "quat_to_axis_angle@identity", "rotation_angle@identity", "rotation_angle@0.1"],
 )
 def test_gradients_are_finite_at_singular_points(fn, x):
-    grad = np.asarray(jax.grad(fn)(x))
+    grad = np.asarray(jax.jit(jax.grad(fn))(x))
     assert np.all(np.isfinite(grad)), grad
 
 
 def test_axis_angle_gradient_at_zero_is_the_small_angle_limit():
     # d q_xyz / d v = I / 2 at v = 0; d w / d v = 0.
-    jac = np.asarray(jax.jacfwd(g.axis_angle_to_quat)(jnp.zeros(3)))
+    jac = np.asarray(jax.jit(jax.jacfwd(g.axis_angle_to_quat))(jnp.zeros(3)))
     np.testing.assert_allclose(jac, np.concatenate([np.zeros((1, 3)), 0.5 * np.eye(3)]), atol=1e-6)
 
 
@@ -189,9 +189,10 @@ def test_se2_round_trip_and_planar_motion_to_last_matches_poses():
     # A random planar trajectory of 4 frames for 8 tractors.
     x, y, yaw = (jnp.asarray(RNG.normal(size=(8, 4)) * s, jnp.float32) for s in (5.0, 5.0, 1.0))
     T = g.planar_pose(x, y, yaw)  # (8, 4, 4, 4)
-    ego = jnp.concatenate([jnp.zeros((8, 1, 3)), g.ego_motion(T[:, :-1], T[:, 1:])], axis=1)
-    got = np.asarray(g.planar_motion_to_last(ego))
-    want = np.asarray(g.ego_motion(T, T[:, -1:]))
+    ego_motion = jax.jit(g.ego_motion)
+    ego = jnp.concatenate([jnp.zeros((8, 1, 3)), ego_motion(T[:, :-1], T[:, 1:])], axis=1)
+    got = np.asarray(jax.jit(g.planar_motion_to_last)(ego))
+    want = np.asarray(ego_motion(T, jnp.broadcast_to(T[:, -1:], T.shape)))
     np.testing.assert_allclose(got, want, atol=1e-4)
     np.testing.assert_array_equal(got[:, -1], 0.0)
 

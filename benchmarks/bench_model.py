@@ -1,0 +1,73 @@
+"""dCAP inference latency and memory: one streaming calibrator step (6 images in, pose out).
+
+    python -m benchmarks.bench_model --preset tiny                    # CPU smoke run
+    python -m benchmarks.bench_model --preset full --dtype bfloat16   # the paper's model, GPU
+
+The paper reports 1.2 s per frame and 8.5-10 GB on an RTX A6000 (PyTorch, VGGT-1B + decoder).
+Prints the machine header and a markdown row (preset, dtype, parameters, compile s, median step
+ms, frames/s, peak device memory), then the same as one JSON line. Parameters are random: only
+shapes matter for time and memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from benchmarks import common
+from dcap_jax.calibrator import calibrator_step, initial_state
+from dcap_jax.models.dcap import DCAP, example_inputs, get_config, param_counts
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="tiny", choices=["tiny", "base", "full"])
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    parser.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"], help="attention implementation")
+    parser.add_argument("--no-cta", action="store_true")
+    parser.add_argument("--repeats", type=int, default=10)
+    args = parser.parse_args(argv)
+
+    cfg = get_config(args.preset, dtype=args.dtype, attention_impl=args.attention, use_cta=not args.no_cta)
+    counts = param_counts(cfg)
+    images, ego, valid, _ = example_inputs(cfg, batch=1)
+    params = jax.jit(DCAP(cfg).init)(jax.random.key(0), images, ego, valid)
+    state = initial_state(cfg)
+    frame, ego_t = images[0, -1], ego[0, -1]
+    mask = np.ones(cfg.num_cams, bool)
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(calibrator_step(cfg, params, state, frame, ego_t, mask))
+    t_compile = time.perf_counter() - t0
+    timing = common.time_fn(calibrator_step, cfg, params, state, frame, ego_t, mask, repeats=args.repeats)
+    peak = common.peak_memory_bytes()
+
+    row = {
+        "preset": args.preset,
+        "dtype": args.dtype,
+        "use_cta": cfg.use_cta,
+        "image_size": list(cfg.image_size),
+        "params_total": sum(v for k, v in counts.items() if k != "trainable"),
+        "params_trainable": counts["trainable"],
+        "compile_s": round(t_compile, 2),
+        "step_ms": round(1e3 * timing["median"], 2),
+        "frames_per_s": round(1.0 / timing["median"], 2),
+        "peak_mem_gb": None if peak is None else round(peak / 2**30, 2),
+    }
+    print(common.header("dCAP streaming inference (one frame, 6 cameras)"))
+    print("| preset | dtype | CTA | image | params (M) | compile (s) | step (ms) | frames/s | peak mem (GB) |")
+    print("|---|---|---|---|---:|---:|---:|---:|---:|")
+    print(
+        f"| {row['preset']} | {row['dtype']} | {row['use_cta']} | {cfg.image_size[0]}x{cfg.image_size[1]} "
+        f"| {row['params_total'] / 1e6:.1f} | {row['compile_s']} | {row['step_ms']} | {row['frames_per_s']} "
+        f"| {row['peak_mem_gb'] if row['peak_mem_gb'] is not None else 'n/a'} |"
+    )
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
