@@ -124,8 +124,12 @@ class DCAP(nn.Module):
         return self.decode(rear, ego_motion, history_valid, tokens[:, -1], camera_mask)
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+def _host_value(x) -> np.ndarray | None:
+    """The array's value on the host, or None while it is being traced (inside jit/grad)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def _check_shape(name: str, x, expected: tuple) -> None:
@@ -177,22 +181,23 @@ def validate_inputs(
         if camera_mask.dtype != jnp.bool_:
             raise ValueError(f"camera_mask must be bool, got dtype {camera_mask.dtype}")
 
-    if _is_concrete(data):
-        values = np.asarray(data)
+    values = _host_value(data)
+    if values is not None:
         if not np.all(np.isfinite(values)):
             raise ValueError(f"{data_name} contain NaN or Inf")
         if tokens is None and (values.min() < -1e-3 or values.max() > 1 + 1e-3):
             raise ValueError(
                 f"images must lie in [0, 1] (got [{values.min():.3g}, {values.max():.3g}]); uint8 images need / 255"
             )
-    if _is_concrete(ego_motion) and not np.all(np.isfinite(np.asarray(ego_motion))):
+    ego = _host_value(ego_motion)
+    if ego is not None and not np.all(np.isfinite(ego)):
         raise ValueError("ego_motion contains NaN or Inf")
-    if _is_concrete(history_valid) and not np.all(np.asarray(history_valid)[:, -1]):
+    valid = _host_value(history_valid)
+    if valid is not None and not np.all(valid[:, -1]):
         raise ValueError("history_valid[:, -1] must be True: the last queue entry is the current frame")
-    if camera_mask is not None and _is_concrete(camera_mask):
-        m = np.asarray(camera_mask)
-        if not np.all(m.any(axis=1)):
-            raise ValueError("camera_mask has a sample with no camera at all")
+    mask = None if camera_mask is None else _host_value(camera_mask)
+    if mask is not None and not np.all(mask.any(axis=1)):
+        raise ValueError("camera_mask has a sample with no camera at all")
 
 
 def trainable_mask(params, cfg: DCAPConfig):

@@ -255,3 +255,21 @@ def test_params_table_cli_prints_every_module(capsys):
     assert f"| Camera Cross-Attention (CCA) | {counts['cca']:,} |" in out
     assert "Temporal" not in out
     assert f"| Trainable total | {counts['trainable']:,} |" in out
+
+
+def test_token_files_round_trip_and_are_checked(tmp_path):
+    from dcap_jax.models.encoder import load_tokens, save_tokens
+
+    cfg = get_config("tiny", token_input=True)
+    tokens = np.random.default_rng(0).normal(size=(7, cfg.num_cams, cfg.token_dim)).astype(np.float32)
+    path = tmp_path / "scene-0001.npy"
+    save_tokens(path, tokens)
+    assert [p.name for p in tmp_path.iterdir()] == ["scene-0001.npy"], "no temporary file may remain"
+    np.testing.assert_array_equal(load_tokens(path, cfg), tokens)
+    with pytest.raises(ValueError, match="expected"):
+        load_tokens(path, get_config("base", token_input=True))
+    with pytest.raises(ValueError, match="NaN"):
+        save_tokens(tmp_path / "bad.npy", np.full((1, 6, 4), np.nan))
+    with pytest.raises(ValueError, match=r"\(T, S, C\)"):
+        save_tokens(tmp_path / "bad.npy", tokens[0])
+    assert not (tmp_path / "bad.npy").exists()
