@@ -11,6 +11,17 @@ Typical use::
     params = model.init(key, images, ego_motion, history_valid)
     out = model.apply(params, images, ego_motion, history_valid)   # out["pose_enc"] (B, 3, 7)
 
+Choices the paper leaves open (each documented where it is made):
+
+* CTA's queue holds the Q-1 previous rear tokens *and* the current one; older frames are aligned
+  with the ego motion composed up to frame t; padded slots become the current token (cta.py).
+* CCA and CTA layer-normalise their inputs before attention; attention has no key bias (it
+  cannot receive a gradient) (layers.py, cca.py).
+* The refinement trunk attends over the fused rear token plus the current six camera tokens
+  (``refine_context``), otherwise its attention has one key and its q/k weights never train.
+* The refinement starts from a learned pose initialised to ``pose_prior`` (refine.py).
+* The output quaternion is unit norm with a free sign; the loss is sign-invariant (head.py).
+
 ``validate_inputs`` is called by ``DCAP.__call__``: shape errors are raised while tracing (before
 anything compiles), value errors (NaN/Inf, images outside [0, 1], no current frame, no camera) on
 concrete arrays; call it yourself on a batch before handing it to a jitted step.
