@@ -14,8 +14,16 @@ sizes, without VGGT's weights:
 * the camera token of the last frame block and of the last global block are concatenated: the
   output token width is C = 2 * enc_width (2048 for VGGT-Large), as VGGT's heads receive it.
 
+Not reproduced (no effect on shapes or parameter count beyond 0.1 %): VGGT's 2D RoPE, DINOv2's
+class token and position-embedding interpolation. At ``vggt_large`` the stub has 908.4 M
+parameters against VGGT's 909.1 M; its weights are random, so it is a stand-in for timing,
+memory and end-to-end training on the simulator, not a pretrained backbone.
+
 Users who run the real VGGT elsewhere store its camera tokens with :func:`save_tokens` and feed
-them with ``DCAPConfig.token_input=True`` (see :func:`load_tokens`).
+them with ``DCAPConfig.token_input=True`` (see :func:`load_tokens`). With the official PyTorch
+code those tokens are ``aggregated_tokens_list[-1][:, :, 0]`` of ``model.aggregator(images)``
+(shape ``(1, S, 2048)`` for the S = 6 images of one time step in CAMERA_NAMES order, CAM_FRONT
+first so that it is VGGT's reference frame); stack the frames of a sequence to ``(T, 6, 2048)``.
 """
 
 from __future__ import annotations
