@@ -1,7 +1,7 @@
 """The paper's full-scale recipe on a GPU: VGGT-Large-shaped backbone frozen, 2048-wide decoder.
 
 Run (one GPU, or all local GPUs data-parallel; add --distributed on a multi-host cluster):
-    python -m articulated_sim.dataset --preset full --out data/full      # once
+    python -m articulated_sim.dataset --preset paper --out data/stt4at   # once
     python -m experiments.train --config gpu_full
 
 Adam 1e-4 constant, batch 4, 24 epochs, L1 translation + rotation weight 1.0 each, queue of 3
@@ -20,7 +20,7 @@ def get_config() -> TrainConfig:
         model_preset="full",
         model={"frozen_encoder": True, "dtype": "bfloat16"},
         optim=OptimConfig(learning_rate=1e-4, schedule="constant"),
-        data=DataConfig(root="data/full", generate_preset="full", worker_count=8),
+        data=DataConfig(root="data/stt4at", generate_preset="paper", worker_count=8),
         batch_size=4,
         num_epochs=24,
         log_every=50,

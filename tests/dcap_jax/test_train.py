@@ -82,6 +82,8 @@ def test_frozen_encoder_is_not_updated(uninterrupted):
         assert same == (name == "encoder"), f"{name}: unchanged={same}"
 
 
+# TensorStore's failed read of the damaged step leaves an asyncio callback behind: noise.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_killed_run_resumes_to_identical_parameters(uninterrupted, tmp_path, caplog):
     expected, expected_losses = uninterrupted
     run_dir = tmp_path / "killed"
