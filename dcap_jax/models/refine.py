@@ -15,10 +15,11 @@ class PoseRefiner(nn.Module):
     """``token (B, C) -> pose_enc (B, iterations, 7)``, one activated pose per iteration.
 
     The trunk runs on the fused rear token, followed (``cfg.refine_context``) by the current
-    frame's camera tokens as context; the pose is read from the first position. Each iteration embeds the current (gradient-stopped) pose, predicts per-channel shift, scale
-    and gate ``(α, β, γ)`` from it (SiLU + Linear), modulates the layer-normalised token as
-    ``x̂ = γ ⊙ (LN(x) ⊙ (1 + β) + α) + x`` (every position of the sequence), runs the ``refine_depth`` trunk blocks and adds the
-    pose head's delta to the pose.
+    frame's camera tokens as context; the pose is read from the first position. Each iteration
+    embeds the current (gradient-stopped) pose, predicts per-channel shift, scale and gate
+    ``(α, β, γ)`` from it (SiLU + Linear), modulates every position of the layer-normalised
+    sequence as ``x̂ = γ ⊙ (LN(x) ⊙ (1 + β) + α) + x``, runs the ``refine_depth`` trunk blocks
+    and adds the pose head's delta to the pose.
 
     Difference from VGGT: the pose starts from a learned ``empty_pose`` initialised to
     ``cfg.pose_prior`` and the first delta is added to it (VGGT's first prediction is the delta

@@ -89,6 +89,15 @@ def test_ablation_switches_remove_modules():
         assert {"encoder", "refine"} <= set(params)
 
 
+def test_refinement_without_context_has_the_same_parameters():
+    with_ctx, without = get_config("tiny"), get_config("tiny", refine_context=False)
+    assert param_counts(with_ctx) == param_counts(without)
+    images, ego, valid, _ = example_inputs(without, abstract=True)
+    model = DCAP(without)
+    params = jax.eval_shape(model.init, jax.ShapeDtypeStruct((2,), jnp.uint32), images, ego, valid)
+    assert jax.eval_shape(model.apply, params, images, ego, valid)["pose_enc"].shape == (1, without.iterations, 7)
+
+
 def test_without_cta_history_is_ignored(tiny):
     cfg, _, params, (images, ego, valid), _, _ = tiny
     model = DCAP(dataclasses.replace(cfg, use_cta=False))
