@@ -16,6 +16,7 @@ import json
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import common
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"], help="attention implementation")
     parser.add_argument("--no-cta", action="store_true")
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--no-matmul-rate", action="store_true", help="skip measuring the matrix rate")
     args = parser.parse_args(argv)
 
     cfg = get_config(args.preset, dtype=args.dtype, attention_impl=args.attention, use_cta=not args.no_cta)
@@ -43,6 +45,8 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     jax.block_until_ready(calibrator_step(cfg, params, state, frame, ego_t, mask))
     t_compile = time.perf_counter() - t0
+    flops = step_flops(cfg, params, state, frame, ego_t, mask)
+    rate = None if args.no_matmul_rate else matmul_rate(args.dtype)
     timing = common.time_fn(calibrator_step, cfg, params, state, frame, ego_t, mask, repeats=args.repeats)
     peak = common.peak_memory_bytes()
 
@@ -57,6 +61,11 @@ def main(argv: list[str] | None = None) -> None:
         "step_ms": round(1e3 * timing["median"], 2),
         "frames_per_s": round(1.0 / timing["median"], 2),
         "peak_mem_gb": None if peak is None else round(peak / 2**30, 2),
+        "gflop": None if flops is None else float(f"{flops / 1e9:.4g}"),
+        "achieved_tflops": None if flops is None else float(f"{flops / timing['median'] / 1e12:.4g}"),
+        "matmul_tflops": None if rate is None else float(f"{rate / 1e12:.4g}"),
+        # The floor: the step's own FLOPs at the matrix rate measured in this process.
+        "floor_ms": None if flops is None or rate is None else float(f"{1e3 * flops / rate:.4g}"),
     }
     print(common.header("dCAP streaming inference (one frame, 6 cameras)"))
     print("| preset | dtype | CTA | image | params (M) | compile (s) | step (ms) | frames/s | peak mem (GB) |")
@@ -66,7 +75,33 @@ def main(argv: list[str] | None = None) -> None:
         f"| {row['params_total'] / 1e6:.1f} | {row['compile_s']} | {row['step_ms']} | {row['frames_per_s']} "
         f"| {row['peak_mem_gb'] if row['peak_mem_gb'] is not None else 'n/a'} |"
     )
+    if row["floor_ms"] is not None:
+        print(f"FLOPs {row['gflop']} G; achieved {row['achieved_tflops']} TFLOP/s; measured {args.dtype} matmul "
+              f"rate {row['matmul_tflops']} TFLOP/s; floor {row['floor_ms']} ms; step / floor = "
+              f"{row['step_ms'] / row['floor_ms']:.2f}")
     print(json.dumps(row))
+
+
+def step_flops(cfg, params, state, frame, ego_t, mask) -> float | None:
+    """FLOPs of one compiled streaming step from XLA's cost analysis (None where unavailable)."""
+    compiled = calibrator_step.lower(cfg, params, state, frame, ego_t, mask).compile()
+    cost = compiled.cost_analysis()
+    if isinstance(cost, list):  # older jax returns one dict per computation
+        cost = cost[0] if cost else {}
+    return float(cost["flops"]) if cost and "flops" in cost else None
+
+
+def matmul_rate(dtype: str, n: int = 8192, repeats: int = 10) -> float:
+    """Dense matrix-multiply FLOP/s on random data in ``dtype`` (f32 accumulation), this device."""
+    dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
+    if jax.default_backend() == "cpu":
+        n = 1024
+    ka, kb = jax.random.split(jax.random.key(1))
+    a = jax.random.normal(ka, (n, n), dt)
+    b = jax.random.normal(kb, (n, n), dt)
+    mm = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=jnp.float32))
+    t = common.time_fn(mm, a, b, repeats=repeats)["median"]
+    return 2.0 * n**3 / t
 
 
 if __name__ == "__main__":
