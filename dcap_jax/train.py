@@ -370,10 +370,19 @@ def make_mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), (DATA_AXIS,))
 
 
-def shard_batch(batch: dict, mesh: Mesh) -> dict:
-    """Host batch (this process's rows) -> global arrays sharded along the batch axis."""
+def shard_batch(batch: dict, mesh: Mesh, whole: bool = False) -> dict:
+    """Host batch -> global arrays sharded along the batch axis.
+
+    ``whole=False``: the batch holds this process's rows of the global batch (training).
+    ``whole=True``: every process holds the same, whole batch (evaluation) and keeps its slice.
+    """
     sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(batch[k])) for k in BATCH_KEYS}
+    return {
+        k: jax.make_array_from_process_local_data(
+            sharding, np.asarray(batch[k]), global_shape=np.shape(batch[k]) if whole else None
+        )
+        for k in BATCH_KEYS
+    }
 
 
 class BatchSource(Protocol):
@@ -518,10 +527,14 @@ class GrainSource:
 
 
 def benchmark_sources(cfg: TrainConfig, model_cfg: Any) -> tuple[GrainSource, GrainSource]:
-    """Train and validation sources of ``cfg.data`` for this process, at the model's image size."""
-    common = dict(image_size=model_cfg.image_size, shard_index=jax.process_index(),
-                  shard_count=jax.process_count(), worker_count=cfg.data.worker_count)
-    train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed, **common)
+    """Train and validation sources of ``cfg.data`` at the model's image size.
+
+    Training is sharded by process; every process reads the whole validation split (see
+    :func:`predict_source`).
+    """
+    common = dict(image_size=model_cfg.image_size, worker_count=cfg.data.worker_count)
+    train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed,
+                            shard_index=jax.process_index(), shard_count=jax.process_count(), **common)
     val_src = GrainSource(cfg.data.root, cfg.data.val_split, cfg.batch_size, train=False, **common)
     return train_src, val_src
 
@@ -537,9 +550,12 @@ def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh,
     """Run the model over a source; returns host arrays over its N frames.
 
     ``{"T_pred": (N, 4, 4), "T_gt": (N, 4, 4), "articulation": (N,), "maneuver": (N,), ...}``;
-    the target is the last frame of each sample. Batches whose size is not a multiple of the
-    device count are padded and the padding dropped.
+    the target is the last frame of each sample. Every process must read the whole source (the
+    devices split each batch); batches whose size is not a multiple of the device count are
+    padded and the padding dropped.
     """
+    from jax.experimental import multihost_utils
+
     n_dev = mesh.devices.size
     out: dict[str, list] = {}
     for i, batch in enumerate(source.epoch(0)):
@@ -548,7 +564,8 @@ def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh,
         n = len(batch["images"])
         pad = (-n) % n_dev
         padded = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in batch.items()}
-        T_pred = np.asarray(jax.device_get(_predict_jit(params, shard_batch(padded, mesh), model_cfg)))[:n]
+        T_pred = _predict_jit(params, shard_batch(padded, mesh, whole=True), model_cfg)
+        T_pred = np.asarray(multihost_utils.process_allgather(T_pred, tiled=True))[:n]
         out.setdefault("T_pred", []).append(T_pred)
         out.setdefault("T_gt", []).append(np.asarray(batch["T_front_rear"])[:, -1])
         for key in ("articulation", "maneuver", "scene_index", "frame_index"):
