@@ -339,6 +339,12 @@ def agent_geoms(tracks: AgentTracks) -> Geoms:
     type0 = np.array([6] * nv + [3] * np_ + [6] * nc, np.int32)
     type1 = np.array([6] * nv + [2] * np_ + [3] * nc, np.int32)
     T, A = tracks.yaw.shape
+    return _agent_geoms(tracks).replace(type=np.broadcast_to(np.concatenate([type0, type1]), (T, 2 * A)))
+
+
+@jax.jit
+def _agent_geoms(tracks: AgentTracks) -> Geoms:
+    T, A = tracks.yaw.shape
     w, l, h = tracks.size[:, 0], tracks.size[:, 1], tracks.size[:, 2]
     cat = tracks.category
     is_ped, is_bike = cat == PEDESTRIAN, cat == BICYCLE
@@ -383,7 +389,7 @@ def agent_geoms(tracks: AgentTracks) -> Geoms:
     seg = jnp.asarray(CATEGORY_SEG, jnp.int32)[cat]
     bc = lambda x: jnp.broadcast_to(x, (T,) + x.shape)  # noqa: E731
     return Geoms(
-        type=np.broadcast_to(np.concatenate([type0, type1]), (T, 2 * A)),
+        type=jnp.zeros((T, 2 * A), jnp.int32),  # set to the static per-slot types by agent_geoms
         size=bc(jnp.concatenate([size0, size1])),
         pos=pos,
         mat=mats,

@@ -151,5 +151,6 @@ def plot_bev(
     os.close(fd)
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private
     os.replace(tmp, out_path)
     return out_path

@@ -207,3 +207,29 @@ def test_highway_has_no_pedestrians():
     assert not valid[cat == agents.PEDESTRIAN].any()
     assert valid[cat != agents.PEDESTRIAN].any()
     assert SEG_ID["pedestrian"] == agents.CATEGORY_SEG[agents.PEDESTRIAN]
+
+
+def test_replay_and_bev_show_the_scene(scene, tmp_path):
+    """The browser replay's body poses are the truck's and the agents'; the BEV plot is written."""
+    from articulated_sim import bev, replay
+
+    town, short, tracks = scene
+    system, states, m = replay.replay_states(short, town=town, tracks=tracks, every=40)
+    assert len(states) == 3 and states[0].x.pos.shape == (m.nbody - 1, 3)
+    base = m.body("tractor_base").id - 1
+    for k, t in enumerate((0, 40, 80)):
+        np.testing.assert_allclose(np.asarray(states[k].x.pos)[base, :2], np.asarray(short.T_world_tractor)[t, :2, 3],
+                                   atol=1e-4)
+        for a in np.nonzero(np.asarray(tracks.valid))[0][:3]:
+            np.testing.assert_allclose(np.asarray(states[k].x.pos)[m.body(f"agent_{a}").id - 1],
+                                       np.asarray(tracks.center)[t, a], atol=1e-4)
+    # Every visible town geom (but the ground plane) is in the replay's world body.
+    assert (m.geom_bodyid == 0).sum() >= towns.num_geoms(town) - 1
+    out = replay.write_replay(str(tmp_path / "r.html"), short, town=town, tracks=tracks, every=40)
+    text = open(out).read()
+    assert "brax-viewer" in text and len(text) > 10_000
+    png = bev.plot_bev(str(tmp_path / "bev.png"), town, trajectory=short, agents=tracks)
+    from PIL import Image
+
+    img = np.asarray(Image.open(png))
+    assert img.shape[0] > 500 and img.std() > 10
