@@ -398,3 +398,30 @@ def _agent_geoms(tracks: AgentTracks) -> Geoms:
         instance=bc(jnp.concatenate([tracks.instance, tracks.instance])),
         texture=jnp.zeros((T, 2 * A), jnp.int32),
     )
+
+
+def box_labels(tracks: AgentTracks) -> dict:
+    """The valid agents' boxes as NumPy, in the layout of ``nuscenes.export.AgentTracks``.
+
+    Returns ``category`` (tuple of nuScenes names), ``size (A', 3)`` w/l/h, ``T_world_box
+    (T, A', 4, 4)`` (x along the length, z up, origin at the box center), ``present (T, A')``,
+    ``instance (A',)`` and ``velocity (T, A', 3)``, for the A' valid agents (one scene).
+    """
+    valid = np.asarray(tracks.valid)
+    idx = np.nonzero(valid)[0]
+    yaw = np.asarray(tracks.yaw)[:, idx]
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.zeros(yaw.shape + (4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
+    T[..., 2, 2] = T[..., 3, 3] = 1.0
+    T[..., :3, 3] = np.asarray(tracks.center)[:, idx]
+    cat = np.asarray(tracks.category)[idx]
+    return {
+        "category": tuple(CATEGORIES[k] for k in cat),
+        "size": np.asarray(tracks.size)[idx].astype(np.float64),
+        "T_world_box": T,
+        "present": np.ones(yaw.shape, bool),
+        "instance": np.asarray(tracks.instance)[idx],
+        "velocity": np.asarray(tracks.velocity)[:, idx],
+    }
+

@@ -77,16 +77,25 @@ class TruckFootprint:
     """Plan-view boxes of the truck used to keep the world clear of it.
 
     Tractor box in the tractor frame (rear-axle origin), trailer box in the trailer frame (axle
-    origin). Defaults: a US sleeper tractor and a 53 ft van (AASHTO WB-67 class).
+    origin). Defaults match ``truck.TruckConfig()``: 5 m wheelbase tractor, 53 ft van (AASHTO WB-67).
     """
 
-    tractor_front: float = 5.6  # m ahead of the rear axle (bumper)
+    tractor_front: float = 6.3  # m ahead of the rear axle (bumper)
     tractor_rear: float = -1.2  # m (behind the axle: negative)
-    trailer_front: float = 13.3  # m ahead of the trailer axle (nose)
-    trailer_rear: float = -2.85
+    trailer_front: float = 13.21  # m ahead of the trailer axle (nose: kingpin + setback)
+    trailer_rear: float = -2.94
     width: float = 2.6
     hitch_offset: float = -0.3  # M: fifth wheel behind the tractor rear axle (negative: ahead)
     kingpin_to_axle: float = 12.3  # L2
+
+    @classmethod
+    def from_truck_config(cls, cfg) -> "TruckFootprint":
+        """The footprint of a ``truck.TruckConfig`` (bumper 1.3 m ahead of the front axle)."""
+        t = cfg.trailer
+        return cls(tractor_front=cfg.wheelbase + 1.3, tractor_rear=-1.2,
+                   trailer_front=t.kingpin_to_axle + t.kingpin_setback, trailer_rear=-cfg.trailer_rear_overhang,
+                   width=max(cfg.cab_width, cfg.trailer_width), hitch_offset=cfg.hitch_offset,
+                   kingpin_to_axle=t.kingpin_to_axle)
 
 
 @dataclasses.dataclass(frozen=True)

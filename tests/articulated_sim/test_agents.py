@@ -117,6 +117,13 @@ def test_labels_are_consistent(scene):
     assert len(set(np.asarray(tr.instance).tolist())) == CFG.num_agents
     # Vehicles move at all (the scene is not frozen).
     assert speed.mean() > 1.0
+    # The exporter's layout: valid agents only, box poses rebuild center and yaw.
+    lab = agents.box_labels(tr)
+    assert len(lab["category"]) == valid.sum() and lab["T_world_box"].shape == ctr.shape[:2] + (4, 4)
+    np.testing.assert_allclose(lab["T_world_box"][..., :3, 3], ctr, atol=1e-6)
+    box_yaw = np.arctan2(lab["T_world_box"][..., 1, 0], lab["T_world_box"][..., 0, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (box_yaw - yaw))), 0.0, atol=1e-6)
+    assert set(lab["category"]) <= set(agents.CATEGORIES)
 
 
 def test_geoms_match_the_boxes(scene):
