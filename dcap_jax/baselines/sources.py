@@ -1,0 +1,422 @@
+"""Every baseline on one split of an exported benchmark, as per-frame ``T_front_rear`` predictions.
+
+:func:`load_split` reads the tables once into :class:`SceneData` (one per scene: ground truth,
+GNSS-IMU readings of both units, tractor odometry, the rigid geometry a baseline may know);
+:func:`run_baselines` runs the image-free baselines on it and returns ``{row name: (N, 4, 4)}``
+in the split's frame order, ready for :func:`dcap_jax.metrics.pose_errors`::
+
+    split = load_split("data/mini", "val")
+    preds = run_baselines(split, T_static)           # T_static from the train split
+    errors = {name: metrics.pose_errors(T, split.T_front_rear) for name, T in preds.items()}
+
+Geometry: the export has no table of hitch / kingpin positions or GNSS mounts, so
+:func:`hitch_geometry` recovers them the way a workshop would measure a truck once: the fifth-wheel
+pivot is the point fixed in both bodies (a least-squares fit over all frames of that trailer type's
+scenes), the camera mounts come from ``calibrated_sensor`` and ``trailer_pose``, each GNSS antenna's
+mount is its mean position in its body frame (the 2 cm noise averages out). These are constants of
+the truck, not per-frame ground truth.
+
+Normalized-scale methods (VGGT, DUSt3R, COLMAP) enter through a file format,
+:func:`load_normalized_poses`: an ``.npz`` with
+
+* ``T_world_cam``  ``(M, 6, 4, 4)`` float: camera-to-world poses of the six cameras (CAMERA_NAMES
+  order, OpenCV axes) in the method's own frame and scale; NaN rows = no reconstruction;
+* ``scene``  ``(M,)`` str and ``frame_index`` ``(M,)`` int: which exported frame each row is.
+
+:func:`align_normalized` applies the paper's per-frame metric-scale alignment to it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcap_jax import geometry as geo
+from dcap_jax import metrics
+from dcap_jax.baselines import hitch, kalman, static
+
+log = logging.getLogger(__name__)
+
+NUM_CAMS = 6
+FRONT, BACK = 0, 3  # CAM_FRONT and CAM_BACK rows of the six cameras
+GNSS_UNITS = ("tractor", "trailer")
+
+STATIC = "Static Calibration"
+KF = "GNSS-IMU (Kalman Filter)"
+GNSS_HITCH = "GNSS-IMU + hitch constraint"
+KINEMATICS = "Hitch kinematics (odometry)"
+KINEMATICS_GNSS = "Hitch kinematics + GNSS bearing"
+BASELINES = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_GNSS)
+"""Row names of :func:`run_baselines`, in table order."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneData:
+    """One scene of a split; T frames at a fixed rate ``dt``."""
+
+    name: str
+    trailer_type: str
+    rows: np.ndarray  # (T,) global frame numbers in the export's FrameIndex
+    dt: float  # s
+    T_front_rear: np.ndarray  # (T, 4, 4) ground truth
+    articulation: np.ndarray  # (T,) rad
+    maneuver: np.ndarray  # (T,) object: maneuver name per frame
+    speed: np.ndarray  # (T,) m/s, tractor rear axle (wheel odometry)
+    yaw_rate: np.ndarray  # (T,) rad/s, tractor gyro
+    tractor: kalman.GnssImu | None
+    trailer: kalman.GnssImu | None
+    geometry: hitch.HitchGeometry
+    num_cams: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """The scenes of a split and the export's frame index; per-frame arrays over the N split frames."""
+
+    root: str
+    name: str
+    scenes: tuple[SceneData, ...]
+    index: object  # articulated_sim.nuscenes.reader.FrameIndex
+
+    @property
+    def rows(self) -> np.ndarray:
+        """(N,) global frame numbers, scenes in order."""
+        return np.concatenate([s.rows for s in self.scenes])
+
+    @property
+    def T_front_rear(self) -> np.ndarray:
+        """(N, 4, 4) ground truth."""
+        return np.concatenate([s.T_front_rear for s in self.scenes])
+
+    @property
+    def articulation(self) -> np.ndarray:
+        """(N,) rad."""
+        return np.concatenate([s.articulation for s in self.scenes])
+
+    @property
+    def maneuver(self) -> np.ndarray:
+        """(N,) maneuver names."""
+        return np.concatenate([s.maneuver for s in self.scenes])
+
+    @property
+    def scene_name(self) -> np.ndarray:
+        """(N,) scene name of every frame."""
+        return np.concatenate([np.full(len(s.rows), s.name, dtype=object) for s in self.scenes])
+
+    @property
+    def frame_index(self) -> np.ndarray:
+        """(N,) frame number within its scene."""
+        return np.concatenate([np.arange(len(s.rows)) for s in self.scenes])
+
+
+# ------------------------------------------------------------------------------------------------
+# Reading the export
+
+
+def _gnss_of(tables, sample_tokens: list[str]) -> dict[str, kalman.GnssImu | None]:
+    """Both units' readings for the given samples; None for a unit with no record at some frame."""
+    by = {(r["sample_token"], r["unit"]): r for r in tables["gnss_imu"]}
+    out: dict[str, kalman.GnssImu | None] = {}
+    for unit in GNSS_UNITS:
+        recs = [by.get((tok, unit)) for tok in sample_tokens]
+        if any(r is None or not {"position", "heading", "gyro"} <= set(r) for r in recs):
+            out[unit] = None
+            continue
+        out[unit] = kalman.GnssImu(
+            position=np.asarray([r["position"] for r in recs], np.float64),
+            heading=np.asarray([r["heading"] for r in recs], np.float64),
+            gyro=np.asarray([r["gyro"] for r in recs], np.float64),
+        )
+    return out
+
+
+def fit_pivot(T_a_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The point fixed in both frames of a jointed pair: ``T_a_b[f] @ p_b = p_a`` for every f.
+
+    ``T_a_b (N, 4, 4)`` -> ``(p_a (3,), p_b (3,))`` by linear least squares on
+    ``p_a - R_f p_b = t_f``. Directions the frames never rotate about stay at the minimum-norm
+    solution (e.g. the height split between the two bodies when the joint only yaws and pitches
+    a little); the relative pose they predict is still exact.
+    """
+    T_a_b = np.asarray(T_a_b, np.float64)
+    if T_a_b.ndim != 3 or T_a_b.shape[1:] != (4, 4) or len(T_a_b) == 0:
+        raise ValueError(f"fit_pivot needs (N, 4, 4) transforms, got {T_a_b.shape}")
+    n = len(T_a_b)
+    A = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -T_a_b[:, :3, :3]], axis=2).reshape(3 * n, 6)
+    x, *_ = np.linalg.lstsq(A, T_a_b[:, :3, 3].reshape(3 * n), rcond=None)
+    return x[:3], x[3:]
+
+
+def _mount(T_world_body: np.ndarray, unit: kalman.GnssImu) -> np.ndarray:
+    """A GNSS unit's mount in its body frame from its readings: mean body-frame antenna position
+    and mean heading offset. ``-> (4, 4)``."""
+    R = T_world_body[:, :3, :3]
+    p = np.einsum("nji,nj->ni", R, np.asarray(unit.position) - T_world_body[:, :3, 3]).mean(0)
+    yaw_body = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    off = np.asarray(unit.heading) - yaw_body
+    yaw = float(np.arctan2(np.sin(off).mean(), np.cos(off).mean()))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = p
+    return T
+
+
+def hitch_geometry(T_tractor_trailer: np.ndarray, T_tractor_front: np.ndarray, T_trailer_rear: np.ndarray,
+                   T_tractor_gnss: np.ndarray, T_trailer_gnss: np.ndarray) -> hitch.HitchGeometry:
+    """:class:`~dcap_jax.baselines.hitch.HitchGeometry` from measured rigid parts.
+
+    ``T_tractor_trailer (N, 4, 4)``: trailer poses relative to the tractor over a drive with some
+    articulation (the pivot is fitted with :func:`fit_pivot`); the four mounts ``(4, 4)``.
+    """
+    h, k = fit_pivot(T_tractor_trailer)
+    as32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731 - the filters run in float32
+    return hitch.HitchGeometry(hitch_in_tractor=as32(h), kingpin_in_trailer=as32(k),
+                               T_tractor_front=as32(T_tractor_front), T_trailer_rear=as32(T_trailer_rear),
+                               T_tractor_gnss=as32(T_tractor_gnss), T_trailer_gnss=as32(T_trailer_gnss))
+
+
+def load_split(root: str, split: str = "val") -> Split:
+    """Read ``split`` ('train', 'val', 'all') of the export at ``root`` into per-scene baseline inputs.
+
+    The geometry of each trailer type is measured over every scene of that type in the export.
+    """
+    from articulated_sim.nuscenes import reader
+    from dcap_jax import data
+
+    index = reader.load_frame_index(root, check=False)
+    tables = reader.load_tables(root, check=False)
+    wanted = data.split_scenes(root, split)
+    if not wanted:
+        raise ValueError(f"{root}: split {split!r} has no scenes")
+    log_of = {r["token"]: r for r in tables["log"]}
+    scene_recs = {r["name"]: r for r in tables["scene"]}
+    samples = {r["token"]: r for r in tables["sample"]}
+    trailer_of = {r["sample_token"]: r for r in tables["trailer_pose"]}
+
+    def tokens_of(name: str) -> list[str]:
+        tok, out = scene_recs[name]["first_sample_token"], []
+        while tok:
+            out.append(tok)
+            tok = samples[tok]["next"]
+        return out
+
+    def trailer_type(name: str) -> str:
+        return log_of[scene_recs[name]["log_token"]].get("trailer_type", "unknown")
+
+    # Truck constants per trailer type, from every scene of that type.
+    per_type: dict[str, dict[str, list]] = {}
+    raw: dict[str, tuple] = {}
+    for si, name in enumerate(index.scene_names):
+        rows = np.flatnonzero(index.scene_index == si)
+        toks = tokens_of(name)
+        T_g_trailer = np.stack([_pose(trailer_of[t]) for t in toks])
+        T_g_tractor = index.T_global_tractor[rows]
+        T_tractor_trailer = np.linalg.solve(T_g_tractor, T_g_trailer)
+        units = _gnss_of(tables, toks)
+        raw[name] = (rows, toks, T_g_tractor, T_g_trailer, units)
+        acc = per_type.setdefault(trailer_type(name), {"rel": [], "rear": [], "front": [], "gnss_tr": [], "gnss_tl": []})
+        acc["rel"].append(T_tractor_trailer)
+        acc["front"].append(index.T_tractor_cam[rows[0], FRONT])
+        acc["rear"].append(np.linalg.solve(T_tractor_trailer[0], index.T_tractor_cam[rows[0], BACK]))
+        if units["tractor"] is not None:
+            acc["gnss_tr"].append(_mount(T_g_tractor, units["tractor"]))
+        if units["trailer"] is not None:
+            acc["gnss_tl"].append(_mount(T_g_trailer, units["trailer"]))
+    geoms = {}
+    for tt, acc in per_type.items():
+        gnss_tr = np.mean(acc["gnss_tr"], 0) if acc["gnss_tr"] else np.eye(4)
+        gnss_tl = np.mean(acc["gnss_tl"], 0) if acc["gnss_tl"] else np.eye(4)
+        geoms[tt] = hitch_geometry(np.concatenate(acc["rel"]), acc["front"][0], acc["rear"][0], gnss_tr, gnss_tl)
+
+    scenes = []
+    for name in wanted:
+        rows, toks, T_g_tractor, _, units = raw[name]
+        dt = float(np.median(np.diff(index.timestamp[rows]))) * 1e-6 if len(rows) > 1 else 0.1
+        # Wheel odometry: the rear axle moves along the tractor's x axis.
+        speed = index.prev_ego_motion[rows, 0] / dt
+        speed[0] = speed[1] if len(rows) > 1 else 0.0
+        tractor = units["tractor"]
+        yaw_rate = (np.asarray(tractor.gyro)[:, 2] if tractor is not None
+                    else np.gradient(np.unwrap(np.asarray(geo.yaw_of(T_g_tractor[:, :3, :3]))), dt))
+        scenes.append(SceneData(
+            name=name, trailer_type=trailer_type(name), rows=rows, dt=dt,
+            T_front_rear=index.T_front_rear[rows], articulation=index.articulation[rows],
+            maneuver=np.asarray(index.maneuver_names, dtype=object)[index.maneuver[rows]],
+            speed=speed, yaw_rate=yaw_rate, tractor=units["tractor"], trailer=units["trailer"],
+            geometry=geoms[trailer_type(name)], num_cams=int(index.image_paths.shape[1]),
+        ))
+    return Split(root=root, name=split, scenes=tuple(scenes), index=index)
+
+
+def _pose(rec: dict) -> np.ndarray:
+    with jax.enable_x64(True):
+        return np.asarray(geo.se3_from_quat(jnp.asarray(rec["rotation"], jnp.float64),
+                                            jnp.asarray(rec["translation"], jnp.float64)))
+
+
+def static_per_trailer_type(train: Split) -> dict[str, np.ndarray]:
+    """Single-shot static calibration of each trailer type from the straightest train frame."""
+    out = {}
+    for tt in dict.fromkeys(s.trailer_type for s in train.scenes):
+        sc = [s for s in train.scenes if s.trailer_type == tt]
+        out[tt] = static.static_calibration(np.concatenate([s.T_front_rear for s in sc]),
+                                            np.concatenate([s.articulation for s in sc]))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Baselines
+
+
+def require_sensors(scene: SceneData, need_gnss: bool = False, need_cams: int = 0) -> None:
+    """Raise a ValueError naming what ``scene`` lacks for a baseline."""
+    if need_gnss:
+        missing = [u for u in GNSS_UNITS if getattr(scene, u) is None]
+        if missing:
+            raise ValueError(f"scene {scene.name}: no GNSS-IMU readings of the {' and '.join(missing)} unit(s); "
+                             "the GNSS baselines need both units")
+    if need_cams and scene.num_cams < need_cams:
+        raise ValueError(f"scene {scene.name} has {scene.num_cams} camera(s); this baseline needs all {need_cams}")
+    if len(scene.rows) < 2:
+        raise ValueError(f"scene {scene.name} has {len(scene.rows)} frame(s); the filters need at least 2")
+
+
+def _units32(scene: SceneData) -> tuple[kalman.GnssImu, kalman.GnssImu]:
+    # Shift to the scene's first antenna position: float32 keeps millimetres near the origin only.
+    origin = np.asarray(scene.tractor.position[0])
+    def cast(u):
+        return kalman.GnssImu(position=jnp.asarray(np.asarray(u.position) - origin, jnp.float32),
+                              heading=jnp.asarray(u.heading, jnp.float32), gyro=jnp.asarray(u.gyro, jnp.float32))
+    return cast(scene.tractor), cast(scene.trailer)
+
+
+_kf = jax.jit(kalman.gnss_imu_kf, static_argnames="dt")
+_gnss_hitch = jax.jit(kalman.gnss_hitch_estimator, static_argnames="dt")
+_kin = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
+_kin_corr = jax.jit(hitch.hitch_kinematics_corrected, static_argnames="dt")
+_from_beta = jax.jit(hitch.front_rear_from_articulation)
+
+
+def hitch_bearing_articulation(scene: SceneData, noise: kalman.KFNoise = kalman.KFNoise()) -> tuple[np.ndarray, np.ndarray]:
+    """Raw articulation measurements from the GNSS units: ``(beta (T,), std (T,))``.
+
+    The tractor heading is its unit's (mount-corrected) heading; the trailer yaw is the bearing of
+    the trailer antenna seen from the hitch point placed by the tractor antenna. The tractor's
+    2 deg heading noise dominates the std; the kinematic filter smooths it.
+    """
+    require_sensors(scene, need_gnss=True)
+    g = scene.geometry
+    ant_tr = np.asarray(g.T_tractor_gnss, np.float64)
+    yaw_tr = np.asarray(scene.tractor.heading) - np.arctan2(ant_tr[1, 0], ant_tr[0, 0])
+    c, s = np.cos(yaw_tr), np.sin(yaw_tr)
+    lever = np.asarray(g.hitch_in_tractor, np.float64)[:2] - ant_tr[:2, 3]
+    hitch_xy = np.asarray(scene.tractor.position)[:, :2] + np.stack([c * lever[0] - s * lever[1],
+                                                                     s * lever[0] + c * lever[1]], -1)
+    d = np.asarray(scene.trailer.position)[:, :2] - hitch_xy
+    ant = np.asarray(g.T_trailer_gnss, np.float64)[:2, 3] - np.asarray(g.kingpin_in_trailer, np.float64)[:2]
+    yaw_tl = np.arctan2(d[:, 1], d[:, 0]) - np.arctan2(ant[1], ant[0])
+    beta = np.asarray(geo.wrap_angle(jnp.asarray(yaw_tr - yaw_tl)))
+    baseline = np.maximum(np.linalg.norm(d, axis=-1), 1.0)
+    std = np.sqrt(noise.gnss_heading**2 + 2.0 * (noise.gnss_pos / baseline) ** 2)
+    return beta, std
+
+
+def scene_baselines(scene: SceneData, T_static: np.ndarray) -> dict[str, np.ndarray]:
+    """All image-free baselines on one scene: ``{row name: T_front_rear (T, 4, 4)}`` (float64)."""
+    require_sensors(scene, need_gnss=True)
+    T = len(scene.rows)
+    tractor, trailer = _units32(scene)
+    g, dt = scene.geometry, scene.dt
+    speed, yaw_rate = jnp.asarray(scene.speed, jnp.float32), jnp.asarray(scene.yaw_rate, jnp.float32)
+    beta_meas, std = hitch_bearing_articulation(scene)
+    # Odometry alone cannot know the articulation at the start: it starts from the first GNSS fix.
+    beta_kin = _kin(speed, yaw_rate, g, dt=dt, beta0=jnp.float32(beta_meas[0]))
+    beta_corr = _kin_corr(speed, yaw_rate, jnp.asarray(beta_meas, jnp.float32), jnp.asarray(std, jnp.float32), g, dt=dt)
+    out = {
+        STATIC: static.predict(T_static, T),
+        KF: _kf(tractor, trailer, g, dt=dt),
+        GNSS_HITCH: _gnss_hitch(tractor, trailer, g, dt=dt),
+        KINEMATICS: _from_beta(beta_kin, g),
+        KINEMATICS_GNSS: _from_beta(beta_corr, g),
+    }
+    return {k: np.asarray(v, np.float64) for k, v in out.items()}
+
+
+def run_baselines(split: Split, T_static: dict[str, np.ndarray] | np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`scene_baselines` over every scene, concatenated: ``{row name: (N, 4, 4)}``.
+
+    ``T_static``: one ``(4, 4)`` or ``{trailer type: (4, 4)}`` (:func:`static_per_trailer_type`).
+    """
+    per_scene = []
+    for s in split.scenes:
+        Ts = T_static if isinstance(T_static, np.ndarray) else T_static.get(s.trailer_type)
+        if Ts is None:
+            raise ValueError(f"no static calibration for trailer type {s.trailer_type!r} (scene {s.name})")
+        per_scene.append(scene_baselines(s, Ts))
+    return {k: np.concatenate([p[k] for p in per_scene]) for k in BASELINES}
+
+
+# ------------------------------------------------------------------------------------------------
+# Normalized-scale methods (VGGT, DUSt3R, COLMAP)
+
+
+def save_normalized_poses(path: str, T_world_cam: np.ndarray, scene: np.ndarray, frame_index: np.ndarray) -> None:
+    """Write the normalized-pose file format (see the module docstring); temp file then rename."""
+    import os
+
+    T_world_cam = np.asarray(T_world_cam, np.float64)
+    _check_normalized(T_world_cam, np.asarray(scene), np.asarray(frame_index), path)
+    tmp = f"{path}.tmp.npz"
+    np.savez(tmp, T_world_cam=T_world_cam, scene=np.asarray(scene, dtype=str), frame_index=np.asarray(frame_index, np.int64))
+    os.replace(tmp, path)
+
+
+def _check_normalized(T, scene, frame_index, what) -> None:
+    if T.ndim != 4 or T.shape[1:] != (NUM_CAMS, 4, 4):
+        raise ValueError(f"{what}: T_world_cam must be (M, {NUM_CAMS}, 4, 4), got {T.shape}")
+    if scene.shape != (T.shape[0],) or frame_index.shape != (T.shape[0],):
+        raise ValueError(f"{what}: scene and frame_index must be ({T.shape[0]},), got {scene.shape} and {frame_index.shape}")
+
+
+def load_normalized_poses(path: str) -> dict[str, np.ndarray]:
+    """Read a normalized-pose ``.npz`` -> ``{"T_world_cam" (M, 6, 4, 4), "scene" (M,), "frame_index" (M,)}``."""
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in ("T_world_cam", "scene", "frame_index") if k not in z]
+        if missing:
+            raise ValueError(f"{path}: normalized-pose file lacks {missing} (see dcap_jax.baselines.sources)")
+        out = {"T_world_cam": z["T_world_cam"].astype(np.float64), "scene": z["scene"].astype(str),
+               "frame_index": z["frame_index"].astype(np.int64)}
+    _check_normalized(out["T_world_cam"], out["scene"], out["frame_index"], path)
+    return out
+
+
+def align_normalized(poses: dict[str, np.ndarray], split: Split, min_norm_sq: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """The appendix's per-frame metric-scale alignment of a normalized-scale method on ``split``.
+
+    Frames absent from ``poses``, with NaN poses, or whose rear-camera baseline is below
+    ``min_norm_sq`` are invalid. Returns ``(T_front_rear (N, 4, 4), valid (N,) bool)``; invalid
+    rows hold the identity (exclude them with ``metrics.summarize(..., valid=valid)``).
+    """
+    key = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(poses["scene"], poses["frame_index"]))}
+    names, frames = split.scene_name, split.frame_index
+    N = len(names)
+    T_front_cams = np.broadcast_to(np.eye(4), (N, 3, 4, 4)).copy()
+    have = np.zeros(N, bool)
+    for n, (s, f) in enumerate(zip(names, frames)):
+        i = key.get((str(s), int(f)))
+        if i is None:
+            continue
+        Tw = poses["T_world_cam"][i]
+        if not np.all(np.isfinite(Tw[[FRONT, 3, 4, 5]])):
+            continue
+        T_front_cams[n] = np.linalg.solve(Tw[FRONT], Tw[3:6])
+        have[n] = True
+    aligned, _, ok = metrics.scale_align(T_front_cams, split.T_front_rear, rear_index=0, min_norm_sq=min_norm_sq)
+    valid = have & ok
+    T_out = np.where(valid[:, None, None], aligned[:, 0], np.eye(4))
+    return T_out, valid
