@@ -355,7 +355,9 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
         for unit in sorted(scene.gnss):
             rec = {"token": token(scene.name, "gnss_imu", unit, f), "sample_token": sample_tok[f], "timestamp": int(ts[f]), "unit": unit}
             for field in sorted(scene.gnss[unit]):
-                rec[field] = _f64(scene.gnss[unit][field][f]).tolist()
+                v = _f64(scene.gnss[unit][field][f])
+                # Antenna positions are global like ego_pose and trailer_pose: shift them with the scene.
+                rec[field] = (v + off if field == "position" else v).tolist()
             t["gnss_imu"].append(rec)
 
     if scene.agents is not None:
