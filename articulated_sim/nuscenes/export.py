@@ -120,7 +120,7 @@ class SceneInput:
     K: np.ndarray  # (6, 3, 3) at (height, width)
     images: np.ndarray  # (T, 6, H, W, 3) uint8
     T_tractor_lidar: np.ndarray  # (4, 4)
-    lidar: Sequence[np.ndarray]  # T arrays (N, 4): x, y, z, intensity in the LIDAR_TOP frame
+    lidar: Sequence[np.ndarray]  # T arrays (N, 4) x, y, z, intensity or (N, 5) with ring, LIDAR_TOP frame
     gnss: Mapping[str, Mapping[str, np.ndarray]]  # unit ('tractor'/'trailer') -> field -> (T, ...)
     agents: AgentTracks | None = None
     map_name: str = ""  # the TownMap this scene lies on; each procedural town instance is its own map
@@ -218,6 +218,9 @@ def _validate_input(s: SceneInput) -> None:
         raise ValueError(f"scene {s.name}: images must be (T={T}, 6, H, W, 3) uint8, got {s.images.shape} {s.images.dtype}")
     if len(s.lidar) != T:
         raise ValueError(f"scene {s.name}: lidar has {len(s.lidar)} sweeps for {T} frames")
+    for f, pts in enumerate(s.lidar):
+        if np.ndim(pts) != 2 or np.shape(pts)[1] not in (4, 5):
+            raise ValueError(f"scene {s.name}: lidar sweep {f} must be (N, 4) or (N, 5), got {np.shape(pts)}")
     if T < 1 or np.any(np.diff(s.time) <= 0):
         raise ValueError(f"scene {s.name}: time must be non-empty and strictly increasing")
     if np.any((s.maneuver < 0) | (s.maneuver >= len(s.maneuver_names))):
@@ -322,9 +325,9 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
         for c, ch in enumerate(schema.CHANNELS):
             name = f"{scene.name}__{ch}__{int(ts[f])}"
             if ch == LIDAR_CHANNEL:
-                pts = np.asarray(scene.lidar[f], dtype=np.float32).reshape(-1, 4)
-                # nuScenes .pcd.bin: float32 (x, y, z, intensity, ring); we have no rings.
-                pcd = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
+                pts = np.asarray(scene.lidar[f], dtype=np.float32)
+                # nuScenes .pcd.bin: float32 (x, y, z, intensity, ring); ring 0 when not given.
+                pcd = pts if pts.shape[-1] == 5 else np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
                 fname, fmt, cs, w, h = f"{name}.pcd.bin", "pcd", lidar_cs, 0, 0
                 pcd.tofile(os.path.join(tmp, ch, fname))
                 lidar_world.append(pts[:, :3].astype(np.float64) @ T_world_lidar[f, :3, :3].T + T_world_lidar[f, :3, 3])

@@ -1,0 +1,491 @@
+"""The benchmark generator (STT4AT-sim): MJX rollouts, procedural towns, agents, sensors -> nuScenes format.
+
+CLI::
+
+    python -m articulated_sim.dataset --preset mini --out data/mini        # ~8 short scenes, 112x64
+    python -m articulated_sim.dataset --out data/stt4at                    # the paper's scale (default)
+    python -m articulated_sim.dataset --preset mini --out data/mini --scenes 4 --width 224 --height 128
+    python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
+
+Pipeline (all on whatever device JAX has): the scenarios of every scene are sampled up front with
+the paper's maneuver shares (:func:`scenarios.sample_scenarios`); rollouts run batched per trailer
+type (``vmap`` over scenarios, ``lax.scan`` over frames); each scene then gets its town around the
+maneuver's path, agents driving its lanes, the exported clip of ``frames`` frames cut around the
+maneuver, six camera images (batched over frames and cameras), a LiDAR sweep and two GNSS-IMU
+units per frame, and is written by :mod:`articulated_sim.nuscenes.export`.
+
+Determinism and resume: every random draw derives from ``seed`` and the scene index, and rollouts
+always run in the same fixed chunks, so a run interrupted at any point and started again produces
+the same bytes. Finished scenes are skipped; a half-written scene lives in a temporary folder and is
+redone.
+
+LiDAR: :mod:`articulated_sim.lidar` (the paper's -20..+20 deg vertical field of view, 200 m range,
+2 cm range noise) with ``lidar_channels`` x ``lidar_azimuths`` beams per sweep, ray-cast against the
+same geoms the cameras see.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from articulated_sim import agents, gnss, lidar, render, rollout, scenarios, towns, truck, types
+from articulated_sim.nuscenes import export, reader
+
+log = logging.getLogger(__name__)
+
+GENERATOR_VERSION = 1
+MAP_RESOLUTION = export.MAP_RESOLUTION
+TURNING = tuple(m for m in scenarios.MANEUVERS if m != "straight")
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """What to generate. ``frames`` is the total number of exported (annotated) frames, spread evenly
+    over the scenes; each scene simulates ``duration`` seconds and exports a clip around its maneuver."""
+
+    scenes: int = 87
+    frames: int = 4533
+    duration: float = 20.0
+    width: int = 224
+    height: int = 128
+    towns: tuple[str, ...] = towns.TOWN_NAMES
+    trailer_types: tuple[str, ...] = truck.TRAILER_TYPE_NAMES
+    seed: int = 0
+    num_vehicles: int = 10
+    num_pedestrians: int = 6
+    num_cyclists: int = 2
+    lidar_channels: int = 32
+    lidar_azimuths: int = 360
+    jpeg_quality: int = 92
+    version: str = "v1.0-trainval"
+    rollout_chunk: int = 8  # scenarios per batched rollout call (fixed: part of determinism)
+
+    def validate(self) -> None:
+        if not isinstance(self.scenes, int) or self.scenes < 1:
+            raise ValueError(f"scenes must be a positive int, got {self.scenes!r}")
+        if not isinstance(self.frames, int) or self.frames < 3 * self.scenes:
+            raise ValueError(f"frames={self.frames} must be at least 3 per scene ({self.scenes} scenes)")
+        if self.frames / self.scenes > self.duration * types.FRAME_RATE_HZ:
+            raise ValueError(f"{self.frames} frames over {self.scenes} scenes do not fit in {self.duration} s scenes")
+        bad = [t for t in self.towns if t not in towns.TOWN_NAMES]
+        if bad or not self.towns:
+            raise ValueError(f"unknown towns {bad}; choose from {towns.TOWN_NAMES}")
+        bad = [t for t in self.trailer_types if t not in truck.TRAILER_TYPE_NAMES]
+        if bad or not self.trailer_types:
+            raise ValueError(f"unknown trailer types {bad}; choose from {truck.TRAILER_TYPE_NAMES}")
+        truck.TruckConfig(camera=self.camera_config()).validate()
+        agents.AgentConfig(self.num_vehicles, self.num_pedestrians, self.num_cyclists).validate()
+        if self.lidar_channels < 1 or self.lidar_azimuths < 1:
+            raise ValueError("lidar_channels and lidar_azimuths must be >= 1")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+        if not self.version.startswith("v1.0-"):
+            raise ValueError(f"version must look like v1.0-<name>, got {self.version!r}")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
+
+    def camera_config(self):
+        return dataclasses.replace(truck.TruckConfig().camera, width=self.width, height=self.height)
+
+    def frames_per_scene(self) -> list[int]:
+        base, extra = divmod(self.frames, self.scenes)
+        return [base + (1 if i < extra else 0) for i in range(self.scenes)]
+
+
+PRESETS: dict[str, DatasetConfig] = {
+    # The paper's scale: 87 scenes, 8 towns, 4,533 annotated 10 Hz frames (52-53 per scene).
+    "paper": DatasetConfig(),
+    # make train / tests on a 2-core CPU: one scene per town, 20 frames each, small images.
+    "mini": DatasetConfig(scenes=8, frames=160, width=112, height=64, trailer_types=("53ft",),
+                          num_vehicles=6, num_pedestrians=3, num_cyclists=1, lidar_channels=16,
+                          lidar_azimuths=180, version="v1.0-mini"),
+}
+
+
+def scene_name(i: int) -> str:
+    return f"scene-{i:04d}"
+
+
+def _scene_keys(seed: int, i: int) -> dict[str, jax.Array]:
+    k = jax.random.fold_in(jax.random.key(seed), i + 1)
+    names = ("rollout", "town", "agents", "gnss", "lidar")
+    return dict(zip(names, jax.random.split(k, len(names))))
+
+
+def _clip_start(scenario: scenarios.Scenario, length: int) -> int:
+    """First exported frame: the clip is centered on the maneuver's curved span."""
+    s = np.asarray(scenario.frame_s)
+    lo, hi = np.asarray(scenario.span)
+    active = np.flatnonzero((s >= lo) & (s <= hi))
+    T = s.shape[0]
+    center = int(active[len(active) // 2]) if active.size else T // 2
+    return int(np.clip(center - length // 2, 0, T - length))
+
+
+def _take(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+RENDER_FRAMES = 4  # frames per render call: a fixed batch shape, compiled once for every scene
+
+
+def _render_clip(static: types.Geoms, dyn: types.Geoms, T_world_cam: np.ndarray, K: np.ndarray, width: int,
+                 height: int) -> tuple[np.ndarray, np.ndarray]:
+    """RGB ``(T, 6, H, W, 3)`` uint8 and instance ids ``(T, 6, H, W)`` of a clip, in fixed-size frame chunks."""
+    T = T_world_cam.shape[0]
+    rgb, inst = [], []
+    for f0 in range(0, T, RENDER_FRAMES):
+        frames = np.minimum(np.arange(f0, f0 + RENDER_FRAMES), T - 1)
+        geoms = render.concat_geoms(
+            jax.tree.map(lambda x: np.broadcast_to(x, (RENDER_FRAMES,) + x.shape), static),
+            jax.tree.map(lambda x: x[frames], dyn),
+        )
+        out = render.render(geoms, jnp.asarray(T_world_cam[frames], jnp.float32), jnp.asarray(K, jnp.float32), width, height)
+        n = min(RENDER_FRAMES, T - f0)
+        rgb.append(np.asarray(out["rgb"])[:n])
+        inst.append(np.asarray(out["instance"])[:n])
+    return np.concatenate(rgb), np.concatenate(inst)
+
+
+def _lidar_sweeps(static: types.Geoms, dyn: types.Geoms, T_world_tractor: np.ndarray, config: lidar.LidarConfig,
+                  key: jax.Array) -> list[np.ndarray]:
+    """One sweep per frame (``lidar.lidar_scan``), the valid points ``(N, 5)`` in the LIDAR_TOP frame."""
+    out = []
+    for f, k in enumerate(jax.random.split(key, T_world_tractor.shape[0])):
+        geoms_f = render.concat_geoms(static, jax.tree.map(lambda x: x[f], dyn))
+        scan = lidar.lidar_scan(T_world_tractor[f], k, config, geoms=geoms_f)
+        out.append(np.asarray(scan.points)[np.asarray(scan.valid)])
+    return out
+
+
+def _visibility(instance: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, tracks: agents.AgentTracks,
+                keep: np.ndarray) -> np.ndarray:
+    """nuScenes visibility level (1..4) per frame and kept agent: the fraction of 27 points spread
+    through the box that land, in some camera, on a pixel showing that agent. ``-> (T, A_kept)``."""
+    g = (np.arange(3) - 1) * 0.4
+    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)  # in units of the box size
+    center = np.asarray(tracks.center)[:, keep]
+    yaw = np.asarray(tracks.yaw)[:, keep]
+    size = np.asarray(tracks.size)[keep][:, [1, 0, 2]]  # box x = length
+    inst = np.asarray(tracks.instance)[keep]
+    T, A = yaw.shape
+    H, W = instance.shape[-2:]
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = grid[None, None] * size[None, :, None]  # (1, A, 27, 3)
+    world = np.stack([c[..., None] * local[..., 0] - s[..., None] * local[..., 1],
+                      s[..., None] * local[..., 0] + c[..., None] * local[..., 1],
+                      np.broadcast_to(local[..., 2], (T, A, 27))], -1) + center[:, :, None]
+    seen = np.zeros((T, A, 27), bool)
+    for cam in range(6):
+        T_cw = np.linalg.inv(T_world_cam[:, cam])
+        pc = np.einsum("tij,tapj->tapi", T_cw[:, :3, :3], world) + T_cw[:, None, None, :3, 3]
+        z = pc[..., 2]
+        uv = np.einsum("ij,tapj->tapi", K[cam], pc)
+        u = np.floor(uv[..., 0] / np.maximum(z, 1e-6)).astype(np.int64)
+        v = np.floor(uv[..., 1] / np.maximum(z, 1e-6)).astype(np.int64)
+        ok = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        tt = np.broadcast_to(np.arange(T)[:, None, None], u.shape)
+        pix = instance[tt, cam, np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)]
+        seen |= ok & (pix == inst[None, :, None])
+    frac = seen.mean(-1)
+    return np.digitize(frac, [0.4, 0.6, 0.8]) + 1
+
+
+def _box_poses(tracks: agents.AgentTracks, keep: np.ndarray) -> np.ndarray:
+    """World poses (T, A_kept, 4, 4) of the kept agents' boxes (yaw only: agents drive on the ground)."""
+    yaw = np.asarray(tracks.yaw, np.float64)[:, keep]
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.zeros(yaw.shape + (4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
+    T[..., 2, 2] = T[..., 3, 3] = 1.0
+    T[..., :3, 3] = np.asarray(tracks.center, np.float64)[:, keep]
+    return T
+
+
+GEOM_TYPES = (render.PLANE, render.SPHERE, render.CAPSULE, render.ELLIPSOID, render.BOX)
+
+
+def type_slots(town_list: Sequence[towns.Town]) -> dict[int, int]:
+    """Per geom type, the most visible geoms any of the towns has: the fixed slot layout."""
+    slots = {}
+    for ty in GEOM_TYPES:
+        slots[ty] = max(int(np.sum((np.asarray(t.geoms.type) == ty) & (np.asarray(t.geoms.rgba)[:, 3] > 0)))
+                        for t in town_list)
+    return slots
+
+
+def pack_static(geoms: types.Geoms, slots: dict[int, int]) -> types.Geoms:
+    """The visible geoms of a town regrouped into fixed per-type slots (padding: invisible, zero size).
+
+    Every town then has the same ``type`` array, so one compiled renderer serves every scene (the
+    renderer specializes on the geom-type layout, and an accelerator grid on the town's extent).
+    """
+    g = jax.tree.map(np.asarray, geoms)
+    parts = []
+    for ty in GEOM_TYPES:
+        idx = np.flatnonzero((g.type == ty) & (g.rgba[:, 3] > 0))
+        if idx.size > slots[ty]:
+            raise ValueError(f"town has {idx.size} geoms of type {ty}, more than its {slots[ty]} slots")
+        pad = slots[ty] - idx.size
+        sel = jax.tree.map(lambda x: x[idx], g)
+        filler = types.Geoms(
+            type=np.full(pad, ty, np.int32), size=np.zeros((pad, 3), np.float32),
+            pos=np.tile(np.array([0.0, 0.0, -1000.0], np.float32), (pad, 1)), mat=np.tile(np.eye(3, dtype=np.float32), (pad, 1, 1)),
+            rgba=np.zeros((pad, 4), np.float32), seg=np.zeros(pad, np.int32), instance=np.full(pad, -1, np.int32),
+            texture=np.zeros(pad, np.int32),
+        )
+        parts += [sel, filler]
+    return render.concat_geoms(*parts)
+
+
+@functools.lru_cache(maxsize=4)
+def _model(trailer_type: str, width: int, height: int) -> truck.TruckModel:
+    cam = dataclasses.replace(truck.TruckConfig().camera, width=width, height=height)
+    return truck.make_model(truck.TruckConfig(trailer_type=trailer_type, camera=cam))
+
+
+# Not jitted with the model as an argument: truck_geoms needs the model's geom types concrete.
+_truck_geoms_batch = jax.vmap(truck.truck_geoms, in_axes=(None, 0))
+
+
+def _plan(cfg: DatasetConfig) -> tuple[scenarios.Scenario, list[str], list[str], list[int]]:
+    """Scenarios, towns, trailer types and clip lengths of every scene (deterministic in the config)."""
+    sc = scenarios.sample_scenarios(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.scenes, duration=cfg.duration)
+    town_of = [cfg.towns[i % len(cfg.towns)] for i in range(cfg.scenes)]
+    trailer_of = [cfg.trailer_types[i % len(cfg.trailer_types)] for i in range(cfg.scenes)]
+    return sc, town_of, trailer_of, cfg.frames_per_scene()
+
+
+def _rollout_chunks(cfg: DatasetConfig, trailer_of: list[str]) -> list[tuple[str, list[int]]]:
+    """Fixed chunks of scenes per trailer type: the batch a scene is simulated in never changes."""
+    chunks = []
+    for tt in cfg.trailer_types:
+        idx = [i for i in range(cfg.scenes) if trailer_of[i] == tt]
+        chunks += [(tt, idx[k : k + cfg.rollout_chunk]) for k in range(0, len(idx), cfg.rollout_chunk)]
+    return chunks
+
+
+def generate(cfg: DatasetConfig, out: str, progress: bool = True) -> dict[str, int]:
+    """Generate (or resume) the dataset at ``out``; returns the record counts per table."""
+    cfg.validate()
+    os.makedirs(out, exist_ok=True)
+    config_path = os.path.join(out, "generator_config.json")
+    cfg_json = dataclasses.asdict(cfg) | {"generator_version": GENERATOR_VERSION}
+    if os.path.isfile(config_path):
+        with open(config_path) as f:
+            old = json.load(f)
+        if old != json.loads(json.dumps(cfg_json)):
+            raise ValueError(f"{out} was generated with another configuration ({config_path}); use a new --out")
+    else:
+        tmp = config_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(cfg_json, f, indent=1)
+        os.replace(tmp, config_path)
+
+    sc, town_of, trailer_of, lengths = _plan(cfg)
+    town_list = [towns.build_town(town_of[i], _scene_keys(cfg.seed, i)["town"], scenarios.reference_path(_take(sc, i)))
+                 for i in tqdm(range(cfg.scenes), desc="towns", disable=not progress, dynamic_ncols=True)]
+    slots = type_slots(town_list)
+    done = set(export.complete_scenes(out))
+    todo = [i for i in range(cfg.scenes) if scene_name(i) not in done]
+    log.info("%d of %d scenes to generate in %s", len(todo), cfg.scenes, out)
+    lidar_cfg = lidar.LidarConfig(channels=cfg.lidar_channels, azimuth_steps=cfg.lidar_azimuths)
+    agent_cfg = agents.AgentConfig(cfg.num_vehicles, cfg.num_pedestrians, cfg.num_cyclists)
+    bar = tqdm(total=cfg.scenes, initial=cfg.scenes - len(todo), desc="scenes", unit="scene", disable=not progress,
+               dynamic_ncols=True)
+    for tt, idx in _rollout_chunks(cfg, trailer_of):
+        if not any(i in todo for i in idx):
+            continue
+        model = _model(tt, cfg.width, cfg.height)
+        # Pad to a full chunk so every chunk has the same batch shape (one compile, same numerics).
+        padded = idx + [idx[-1]] * (cfg.rollout_chunk - len(idx))
+        batch = jax.tree.map(lambda x: x[np.asarray(padded)], sc)
+        keys = jnp.stack([_scene_keys(cfg.seed, i)["rollout"] for i in padded])
+        trajs = jax.device_get(rollout.rollout_batch(model, batch, keys))
+        for j, i in enumerate(idx):
+            if i not in todo:
+                continue
+            _write_one(cfg, out, i, model, _take(sc, i), _take(trajs, j), town_list[i], slots, tt, lengths[i],
+                       agent_cfg, lidar_cfg)
+            bar.update(1)
+    bar.close()
+    manifest = {"maneuvers": list(scenarios.MANEUVERS), "generator": cfg_json, "towns": list(cfg.towns),
+                "trailer_types": list(cfg.trailer_types)}
+    return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest)
+
+
+def _write_one(cfg: DatasetConfig, out: str, i: int, model: truck.TruckModel, scenario: scenarios.Scenario,
+               traj_full: types.Trajectory, town: towns.Town, slots: dict[int, int], trailer_type: str, length: int,
+               agent_cfg: agents.AgentConfig, lidar_cfg: lidar.LidarConfig) -> None:
+    keys = _scene_keys(cfg.seed, i)
+    start = _clip_start(scenario, length)
+    traj = jax.tree.map(lambda x: x[start : start + length], traj_full)
+    traj = traj.replace(time=traj.time - traj.time[0])
+    town_name = town.name
+    smap = towns.rasterize_map(town, resolution=MAP_RESOLUTION)
+    name = scene_name(i)
+    export.write_town_map(out, export.TownMap(
+        name=name, location=town_name, layers=dict(zip(smap.names, smap.layers)), origin=smap.origin,
+        resolution=smap.resolution,
+    ))
+    tracks = agents.simulate_agents(town.lanes, traj, keys["agents"], agent_cfg)
+    dyn = render.concat_geoms(_truck_geoms_batch(model, jnp.asarray(traj.qpos)), agents.agent_geoms(tracks))
+    static = pack_static(town.geoms, slots)
+    K = np.asarray(model.rig.K)
+    rgb, instance = _render_clip(static, dyn, np.asarray(traj.T_world_cam), K, cfg.width, cfg.height)
+    sweeps = _lidar_sweeps(static, dyn, np.asarray(traj.T_world_tractor, np.float32), lidar_cfg, keys["lidar"])
+    g = gnss.simulate_gnss_imu(traj, keys["gnss"])
+    readings = {unit: {f: np.asarray(getattr(getattr(g, unit), f)) for f in ("position", "heading", "gyro", "accel")}
+                for unit in ("tractor", "trailer")}
+    keep = np.flatnonzero(np.asarray(tracks.valid))
+    T = length
+    agent_tracks = export.AgentTracks(
+        category=tuple(agents.CATEGORIES[int(c)] for c in np.asarray(tracks.category)[keep]),
+        size=np.asarray(tracks.size, np.float64)[keep],
+        T_world_box=_box_poses(tracks, keep),
+        present=np.ones((T, keep.size), bool),
+        visibility=_visibility(instance, np.asarray(traj.T_world_cam, np.float64), K, tracks, keep),
+    )
+    scene = export.scene_from_trajectory(
+        name=name, index=i, town=town_name, trailer_type=trailer_type, traj=traj, rig=model.rig, images=rgb,
+        lidar=sweeps, T_tractor_lidar=np.asarray(lidar.lidar_mount(lidar_cfg), np.float64), gnss=readings, maneuver_names=scenarios.MANEUVERS,
+        agents=agent_tracks, map_name=name, world_offset=np.array([-smap.origin[0], -smap.origin[1], 0.0]),
+        description=f"{town_name}, {scenarios.MANEUVERS[int(scenario.maneuver)]}, {trailer_type} trailer, "
+                    f"frames {start}-{start + length - 1} of the rollout",
+    )
+    export.write_scene(out, scene, jpeg_quality=cfg.jpeg_quality)
+
+
+# ------------------------------------------------------------------------------------------------
+# stats
+
+
+def frame_stats(root: str) -> dict:
+    """Frame counts per maneuver, straight vs turning, and the articulation angles of an export."""
+    fi = reader.load_frame_index(root, check=False)
+    names = fi.maneuver_names
+    counts = {n: int(np.sum(fi.maneuver == k)) for k, n in enumerate(names)}
+    turning = sum(v for k, v in counts.items() if k != "straight")
+    return {"frames": len(fi), "scenes": len(fi.scene_names), "counts": counts, "turning": turning,
+            "straight": counts.get("straight", 0), "articulation_deg": np.degrees(fi.articulation),
+            "towns": sorted(set(fi.town.tolist()))}
+
+
+def write_stats(root: str, out_dir: str | None = None) -> tuple[str, str]:
+    """``stats.md`` (markdown table next to the paper's shares) and ``stats.png`` (like the paper's
+    distribution figure, plus a histogram of articulation angles). Returns both paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = out_dir or root
+    os.makedirs(out_dir, exist_ok=True)
+    st = frame_stats(root)
+    n, turning = st["frames"], st["turning"]
+    lines = [
+        f"# Frame distribution of {os.path.basename(os.path.normpath(root))}", "",
+        f"{st['scenes']} scenes in {len(st['towns'])} towns, {n} annotated frames at 10 Hz.", "",
+        "| maneuver | frames | share of all | share of turning | paper (share of turning) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    paper_turn = {k: v / scenarios.TURNING_SHARE for k, v in scenarios.FRAME_SHARES.items() if k != "straight"}
+    for k, v in st["counts"].items():
+        of_turn = "" if k == "straight" or not turning else f"{100 * v / turning:.1f} %"
+        paper = (f"{100 * (1 - scenarios.TURNING_SHARE):.1f} % of all" if k == "straight"
+                 else f"{100 * paper_turn.get(k, 0.0):.1f} %")
+        lines.append(f"| {k} | {v} | {100 * v / max(n, 1):.1f} % | {of_turn} | {paper} |")
+    lines += [f"| **turning** | {turning} | {100 * turning / max(n, 1):.1f} % | | {100 * scenarios.TURNING_SHARE:.1f} % of all |", ""]
+    art = np.abs(st["articulation_deg"])
+    lines += [f"|articulation| (deg): median {np.median(art):.1f}, 95th percentile {np.percentile(art, 95):.1f}, "
+              f"max {art.max():.1f}.", ""]
+    md = os.path.join(out_dir, "stats.md")
+    with open(md + ".tmp", "w") as f:
+        f.write("\n".join(lines))
+    os.replace(md + ".tmp", md)
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    axes[0].pie([st["straight"], turning], labels=["straight", "turning"], autopct="%1.1f%%",
+                colors=["#9db4c0", "#e07a5f"], startangle=90)
+    axes[0].set_title(f"All frames (n={n})")
+    turn = {k: v for k, v in st["counts"].items() if k != "straight" and v > 0}
+    if turn:
+        axes[1].pie(list(turn.values()), labels=list(turn), autopct="%1.1f%%", startangle=90)
+    axes[1].set_title(f"Turning frames (n={turning})")
+    axes[2].hist(st["articulation_deg"], bins=np.arange(-90, 91, 5), color="#3d5a80")
+    axes[2].set_xlabel("articulation angle (deg)")
+    axes[2].set_ylabel("frames")
+    axes[2].set_title("Articulation")
+    fig.tight_layout()
+    png = os.path.join(out_dir, "stats.png")
+    fig.savefig(png + ".tmp.png", dpi=110)
+    plt.close(fig)
+    os.replace(png + ".tmp.png", png)
+    return md, png
+
+
+# ------------------------------------------------------------------------------------------------
+# CLI
+
+
+def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
+    cfg = PRESETS[args.preset]
+    over = {}
+    for field in ("scenes", "frames", "width", "height", "seed", "duration"):
+        if getattr(args, field) is not None:
+            over[field] = getattr(args, field)
+    if args.scenes is not None and args.frames is None:
+        over["frames"] = args.scenes * (cfg.frames // cfg.scenes)
+    if args.towns:
+        over["towns"] = tuple(args.towns.split(","))
+    if args.trailer_types:
+        over["trailer_types"] = tuple(args.trailer_types.split(","))
+    return dataclasses.replace(cfg, **over)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if argv and argv[0] == "stats":
+        p = argparse.ArgumentParser(prog="python -m articulated_sim.dataset stats")
+        p.add_argument("root")
+        p.add_argument("--out", default=None, help="folder for stats.md / stats.png (default: the dataset root)")
+        a = p.parse_args(argv[1:])
+        md, png = write_stats(a.root, a.out)
+        sys.stdout.write(open(md).read() + f"\nwrote {md} and {png}\n")
+        return 0
+    p = argparse.ArgumentParser(prog="python -m articulated_sim.dataset", description=__doc__.split("\n")[0])
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    p.add_argument("--out", required=True)
+    p.add_argument("--scenes", type=int)
+    p.add_argument("--frames", type=int, help="total annotated frames (default: the preset's per-scene count)")
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float, help="simulated seconds per scene")
+    p.add_argument("--towns", help=f"comma-separated subset of {','.join(towns.TOWN_NAMES)}")
+    p.add_argument("--trailer-types", dest="trailer_types", help=f"comma-separated subset of {','.join(truck.TRAILER_TYPE_NAMES)}")
+    a = p.parse_args(argv)
+    cfg = _config_from_args(a)
+    t0 = time.time()
+    counts = generate(cfg, a.out)
+    log.info("dataset at %s: %s records, %.0f s", a.out, counts, time.time() - t0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

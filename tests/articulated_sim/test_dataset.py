@@ -1,0 +1,143 @@
+"""The generator's pieces (plan, clip, static-geom packing, LiDAR beams, visibility, stats, CLI).
+
+The end-to-end run (MJX rollouts + rendering) costs minutes of compilation on a 2-core CPU, so it
+lives in ``benchmarks/bench_data.py``; here every piece is checked on its own, fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from articulated_sim import agents, dataset, render, scenarios, towns, types
+from articulated_sim.nuscenes import synthetic
+from dcap_jax import geometry
+
+
+def test_paper_preset_matches_the_paper_scale():
+    cfg = dataset.PRESETS["paper"]
+    cfg.validate()
+    per = cfg.frames_per_scene()
+    assert cfg.scenes == 87 and len(set(cfg.towns)) == 8 and sum(per) == 4533
+    assert max(per) - min(per) <= 1
+    mini = dataset.PRESETS["mini"]
+    mini.validate()
+    assert mini.scenes * 20 == mini.frames and (mini.width, mini.height) == (112, 64)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(scenes=0), "scenes"),
+        (dict(frames=5), "frames"),
+        (dict(frames=87 * 500), "do not fit"),
+        (dict(towns=("Town99",)), "towns"),
+        (dict(trailer_types=("60ft",)), "trailer types"),
+        (dict(width=3), "width"),
+        (dict(version="trainval"), "version"),
+    ],
+)
+def test_bad_config_is_refused_before_anything_runs(change, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(dataset.PRESETS["paper"], **change).validate()
+
+
+def test_plan_is_deterministic_and_follows_the_paper_shares():
+    cfg = dataclasses.replace(dataset.PRESETS["paper"], scenes=40, frames=40 * 20)
+    sc, town_of, trailer_of, lengths = dataset._plan(cfg)
+    sc2, _, _, _ = dataset._plan(cfg)
+    np.testing.assert_array_equal(np.asarray(sc.frame_s), np.asarray(sc2.frame_s))
+    counts = scenarios.frame_counts(40)
+    got = {m: int(np.sum(np.asarray(sc.maneuver) == k)) for k, m in enumerate(scenarios.MANEUVERS)}
+    assert got == {m: counts.get(m, 0) for m in scenarios.MANEUVERS}
+    assert set(town_of) == set(towns.TOWN_NAMES) and len(set(trailer_of)) == 3
+    chunks = dataset._rollout_chunks(cfg, trailer_of)
+    assert sorted(i for _, idx in chunks for i in idx) == list(range(40))
+    assert all(len(idx) <= cfg.rollout_chunk and {trailer_of[i] for i in idx} == {tt} for tt, idx in chunks)
+
+
+def test_clip_covers_the_maneuver():
+    sc = scenarios.make_scenario("u_turn", duration=20.0)
+    start = dataset._clip_start(sc, 52)
+    s = np.asarray(sc.frame_s)
+    lo, hi = np.asarray(sc.span)
+    clip = s[start : start + 52]
+    assert 0 <= start <= s.shape[0] - 52
+    assert np.any((clip >= lo) & (clip <= hi))
+    # The clip sits on the curved part, not at the start of the lead-in.
+    assert np.mean((clip >= lo) & (clip <= hi)) > 0.9
+
+
+@pytest.fixture(scope="module")
+def two_towns():
+    sc = scenarios.make_scenario("single_turn", duration=15.0)
+    path = scenarios.reference_path(sc)
+    return [towns.build_town(n, jax.random.key(i), path) for i, n in enumerate(("Town01", "Town06"))]
+
+
+def test_packed_towns_share_one_type_layout_and_render_the_same(two_towns):
+    slots = dataset.type_slots(two_towns)
+    packed = [dataset.pack_static(t.geoms, slots) for t in two_towns]
+    np.testing.assert_array_equal(packed[0].type, packed[1].type)
+    for town, p in zip(two_towns, packed):
+        assert int(np.sum(np.asarray(p.rgba)[:, 3] > 0)) == towns.num_geoms(town)
+    # Packing only reorders visible geoms and adds invisible ones: the camera sees the same image.
+    town = two_towns[1]
+
+    T_world_cam = np.asarray(geometry.look_at_cv(np.array([5.0, -3.0, 3.0]), np.array([40.0, 0.0, 0.0])))[None, None]
+    K = np.asarray(geometry.intrinsics_from_fov(24, 16, 1.9))[None]
+    a = render.render(jax.tree.map(lambda x: x[None], town.geoms), T_world_cam, K, 24, 16)
+    b = render.render(jax.tree.map(lambda x: np.asarray(x)[None], packed[1]), T_world_cam, K, 24, 16)
+    np.testing.assert_array_equal(np.asarray(a["rgb"]), np.asarray(b["rgb"]))
+    with pytest.raises(ValueError, match="slots"):
+        dataset.pack_static(two_towns[0].geoms, {k: 0 for k in slots})
+
+
+def test_visibility_levels_follow_the_instance_pixels():
+    """An agent fully on its own pixels is level 4; hidden behind something else it is level 1."""
+
+    W, H = 64, 48
+    T_world_cam = np.tile(np.eye(4), (1, 6, 1, 1))
+    T_world_cam[0, :] = np.asarray(geometry.look_at_cv(np.array([0.0, 0.0, 1.0]), np.array([10.0, 0.0, 1.0])))
+    K = np.tile(np.asarray(geometry.intrinsics_from_fov(W, H, 1.5)), (6, 1, 1))
+    tracks = agents.AgentTracks(
+        center=np.array([[[10.0, 0.0, 1.0], [10.0, 3.0, 1.0]]]), size=np.array([[2.0, 4.0, 2.0], [2.0, 4.0, 2.0]]),
+        yaw=np.zeros((1, 2)), rotation=np.tile([1.0, 0, 0, 0], (1, 2, 1)), velocity=np.zeros((1, 2, 3)),
+        category=np.array([0, 0]), instance=np.array([0, 1]), valid=np.array([True, True]), lane=np.zeros(2, int),
+        rgb=np.zeros((2, 3)), counts=(2, 0, 0),
+    )
+    instance = np.full((1, 6, H, W), 0, np.int32)  # every pixel shows agent 0; agent 1 is hidden
+    vis = dataset._visibility(instance, T_world_cam, K, tracks, np.array([0, 1]))
+    assert vis.tolist() == [[4, 1]]
+
+
+def test_stats_table_and_plot(tmp_path):
+    root = str(tmp_path / "ds")
+    synthetic.write_synthetic_dataset(root, num_scenes=3, num_frames=6)
+    st = dataset.frame_stats(root)
+    assert st["frames"] == 18 and st["straight"] + st["turning"] == 18
+    # The synthetic scenes label the second half of each scene as a turn.
+    assert st["counts"]["single_turn"] == 3 * 3
+    md, png = dataset.write_stats(root, str(tmp_path / "stats"))
+    text = open(md).read()
+    assert "| single_turn | 9 | 50.0 % | 100.0 % |" in text and "| straight | 9 | 50.0 % |" in text
+    assert os.path.getsize(png) > 10_000
+
+
+def test_cli_overrides_and_refuses_a_changed_config(tmp_path):
+    p = argparse.Namespace(
+        preset="mini", out="x", scenes=4, frames=None, width=None, height=None, seed=3, duration=None,
+        towns="Town01,Town02", trailer_types=None)
+    cfg = dataset._config_from_args(p)
+    assert (cfg.scenes, cfg.frames, cfg.seed, cfg.towns) == (4, 80, 3, ("Town01", "Town02"))
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "generator_config.json").write_text(json.dumps(dataclasses.asdict(cfg) | {"generator_version": 0}))
+    with pytest.raises(ValueError, match="another configuration"):
+        dataset.generate(cfg, str(out), progress=False)
