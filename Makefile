@@ -10,6 +10,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
+# nuscenes-devkit pins numpy<2 (JAX needs 2): install it without deps, then its runtime needs.
+	$(PY) -m pip install -q --no-deps nuscenes-devkit==1.2.0
+	$(PY) -m pip install -q pyquaternion shapely cachetools descartes fire opencv-python-headless pycocotools scikit-learn scipy parameterized
 	touch $(STAMP)
 
 train: $(STAMP)
@@ -21,6 +24,12 @@ eval: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest tests
+
+DATA ?= data/mini
+PRESET ?= mini
+dataset: $(STAMP)
+	$(PY) -m articulated_sim.dataset --preset $(PRESET) --out $(DATA)
+	$(PY) -m articulated_sim.dataset stats $(DATA)
 
 montage: $(STAMP)
 	$(PY) -m articulated_sim.viz --out runs/montage
