@@ -340,17 +340,25 @@ def _bundle_bounds(o, d, valid):
 
 
 def _cull(sphere, oc, rho, axis, theta, t_limit):
-    """Which geoms' bounding spheres meet the bundle's cone within t_limit. (N, 4) -> (N,) bool.
+    """Which geoms' bounding spheres meet the bundle's cone within t_limit, and how near they start.
 
     A ray starting within rho of oc hits a sphere (c, r) only if the ray from oc hits (c, r + rho);
-    a sphere of angular radius alpha at angle phi from the axis meets the cone iff phi - alpha <= theta.
+    a sphere of angular radius alpha at angle phi from the axis meets the cone iff
+    phi <= theta + alpha, tested on cosines (no inverse trigonometry per geom).
+    (N, 4) -> (N,) bool.
     """
     w = sphere[:, :3] - oc
-    dist = jnp.linalg.norm(w, axis=-1)
+    dist = jnp.sqrt(jnp.sum(w * w, axis=-1))
     r = sphere[:, 3] + rho
-    phi = jnp.arctan2(_cross_norm(axis[None], w), w @ axis)
-    alpha = jnp.arcsin(jnp.clip(r / jnp.maximum(dist, 1e-12), 0.0, 1.0))
-    meets = (dist <= r) | (phi <= theta + alpha + 1e-4)
+    inv = 1.0 / jnp.maximum(dist, 1e-12)
+    cos_phi = (w @ axis) * inv
+    sin_a = jnp.clip(r * inv, 0.0, 1.0)
+    cos_a = jnp.sqrt(1.0 - sin_a * sin_a)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    cos_lim = ct * cos_a - st * sin_a  # cos(theta + alpha)
+    sin_lim = st * cos_a + ct * sin_a
+    beyond_pi = (theta >= 0.5 * jnp.pi) & (sin_a >= st)  # theta + alpha >= pi: every direction
+    meets = (dist <= r) | beyond_pi | (cos_phi >= cos_lim - 1e-4 * jnp.abs(sin_lim) - 1e-6)
     return meets & (sphere[:, 3] >= 0) & (dist - r <= t_limit)
 
 
@@ -635,7 +643,7 @@ class RenderConfig:
     shadows: bool = False  # one extra ray per pixel towards the sun
     max_dist: float = 1000.0  # meters; farther hits render as sky
     tile: int = 16  # pixels per side of the square ray bundles culled together
-    batch: int = 32  # candidate geoms tested per step of a bundle
+    batch: int = 16  # candidate geoms tested per step of a bundle (padding waste vs loop overhead)
     tiles_per_step: int = 1  # bundles vmapped per lax.map step (raise on GPU; memory grows with it)
 
     def __post_init__(self):

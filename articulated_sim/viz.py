@@ -199,3 +199,108 @@ def save_gif(path, frames, fps: float = 5.0) -> Path:
     imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
     return path
+
+
+# --------------------------------------------------------------------------------------------
+# CLI: a U-turn in a town, six views
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MontageConfig:
+    """What ``python -m articulated_sim.viz`` renders."""
+
+    out: str = "runs/montage"
+    maneuver: str = "u_turn"
+    town: str = "Town05"
+    seed: int = 0
+    width: int = 400
+    height: int = 224
+    gif_width: int = 200
+    gif_height: int = 112
+    gif_frames: int = 16
+    vehicles: int = 8
+    pedestrians: int = 6
+    shadows: bool = True
+
+
+def _scene_frames(cfg: MontageConfig):
+    """Roll out the maneuver; returns (traj, rig, accel, dynamic geoms (T, G)) of the scene."""
+    import jax
+
+    from articulated_sim import agents, render, rollout, scenarios, towns, truck
+
+    key = jax.random.key(cfg.seed)
+    k_roll, k_town, k_agents = jax.random.split(key, 3)
+    model = truck.make_model(truck.TruckConfig())
+    scenario = scenarios.make_scenario(cfg.maneuver)
+    logger.info("rolling out %s (%d frames)", cfg.maneuver, scenario.num_frames)
+    traj = rollout.rollout_jit(model, scenario, k_roll)
+    town = towns.build_town(cfg.town, k_town, scenarios.reference_path(scenario))
+    accel = render.build_accel(town.geoms)
+    # Not jitted: truck_geoms indexes NumPy model fields with its geom ids, which must stay concrete.
+    truck_g = jax.vmap(truck.truck_geoms, in_axes=(None, 0))(model, traj.qpos)
+    parts = [truck_g]
+    if cfg.vehicles + cfg.pedestrians > 0:
+        tracks = agents.simulate_agents(
+            town.lanes, traj, k_agents,
+            agents.AgentConfig(num_vehicles=cfg.vehicles, num_pedestrians=cfg.pedestrians),
+        )
+        parts.append(agents.agent_geoms(tracks))
+    return traj, model.rig, accel, render.concat_geoms(*parts)
+
+
+def make_montage(cfg: MontageConfig) -> dict[str, Path]:
+    """Render the scenario of ``cfg`` and write the PNG montages and the GIF under ``cfg.out``."""
+    import jax
+
+    from articulated_sim import render, sensors
+
+    out = Path(cfg.out)
+    traj, rig, accel, dyn = _scene_frames(cfg)
+    T = int(traj.time.shape[0])
+    frame = int(np.argmax(np.abs(np.asarray(traj.articulation))))
+    beta = math.degrees(float(traj.articulation[frame]))
+    rcfg = render.RenderConfig(shadows=cfg.shadows)
+    at = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+
+    K = sensors.with_resolution(rig, cfg.width, cfg.height).K
+    logger.info("rendering frame %d (articulation %.1f deg) at %dx%d", frame, beta, cfg.width, cfg.height)
+    views = render.render(at(dyn, frame), traj.T_world_cam[frame], K, cfg.width, cfg.height, accel=accel, config=rcfg)
+    title = f"{cfg.maneuver} in {cfg.town}, t = {float(traj.time[frame]):.1f} s, articulation {beta:+.1f} deg"
+    paths = {
+        "montage": save_png(out / "montage.png", montage(np.asarray(views["rgb"]), title=title)),
+        "seg": save_png(out / "montage_seg.png", montage(colorize_seg(views["seg"]), title=title + " (segmentation)")),
+        "depth": save_png(out / "montage_depth.png", montage(colorize_depth(views["depth"]), title=title + " (depth)")),
+    }
+
+    frames = np.unique(np.linspace(0, T - 1, cfg.gif_frames).round().astype(int))
+    Kg = sensors.with_resolution(rig, cfg.gif_width, cfg.gif_height).K
+    logger.info("rendering %d GIF frames at %dx%d", len(frames), cfg.gif_width, cfg.gif_height)
+    gif = render.render(at(dyn, frames), traj.T_world_cam[frames], Kg, cfg.gif_width, cfg.gif_height,
+                        accel=accel, config=rcfg)
+    rgb = np.asarray(gif["rgb"])
+    pics = [
+        montage(rgb[i], title=f"t = {float(traj.time[f]):4.1f} s  articulation {math.degrees(float(traj.articulation[f])):+5.1f} deg")
+        for i, f in enumerate(frames)
+    ]
+    paths["gif"] = save_gif(out / "scenario.gif", pics, fps=4.0)
+    return paths
+
+
+def main(argv=None) -> None:
+    defaults = MontageConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(MontageConfig):
+        if f.type in ("bool", bool):
+            p.add_argument(f"--{f.name.replace('_', '-')}", action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)), default=f.default)
+    cfg = MontageConfig(**vars(p.parse_args(argv)))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    for name, path in make_montage(cfg).items():
+        logger.info("wrote %s: %s", name, path)
+
+
+if __name__ == "__main__":
+    main()
