@@ -496,8 +496,13 @@ def _scene_sets(accel, dyn, groups):
 # --------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("groups", "bundle", "batch"))
-def _cast_core(geoms, accel, origins, dirs, max_dist, *, groups, bundle, batch):
+def _default_steps() -> int:
+    """Bundles per lax.map step: one on CPU (no padding waste), many on accelerators (parallelism)."""
+    return 1 if jax.default_backend() == "cpu" else 256
+
+
+@functools.partial(jax.jit, static_argnames=("groups", "bundle", "batch", "steps"))
+def _cast_core(geoms, accel, origins, dirs, max_dist, *, groups, bundle, batch, steps):
     R = origins.shape[0]
     n = -(-R // bundle)
     pad = n * bundle - R
@@ -514,7 +519,7 @@ def _cast_core(geoms, accel, origins, dirs, max_dist, *, groups, bundle, batch):
         hit = idx >= 0
         return jnp.where(hit, t, -1.0), idx, jnp.where(hit[:, None], nrm, 0.0)
 
-    dist, idx, nrm = jax.lax.map(one, (o, d))
+    dist, idx, nrm = jax.lax.map(one, (o, d), batch_size=min(steps, n) if steps > 1 else None)
     return dist.reshape(-1)[:R], idx.reshape(-1)[:R], nrm.reshape(-1, 3)[:R]
 
 
@@ -561,7 +566,7 @@ def cast_rays(
     bundle = int(min(bundle, max(1, np.shape(origins)[0])))
     return _cast_core(
         geoms, accel, jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32),
-        jnp.float32(max_dist), groups=groups, bundle=bundle, batch=int(batch),
+        jnp.float32(max_dist), groups=groups, bundle=bundle, batch=int(batch), steps=_default_steps(),
     )
 
 
@@ -644,10 +649,12 @@ class RenderConfig:
     max_dist: float = 1000.0  # meters; farther hits render as sky
     tile: int = 16  # pixels per side of the square ray bundles culled together
     batch: int = 16  # candidate geoms tested per step of a bundle (padding waste vs loop overhead)
-    tiles_per_step: int = 1  # bundles vmapped per lax.map step (raise on GPU; memory grows with it)
+    tiles_per_step: int = 0  # bundles vmapped per lax.map step; 0 = auto (1 on CPU, 256 on GPU)
 
     def __post_init__(self):
-        for name in ("tile", "batch", "tiles_per_step"):
+        if self.tiles_per_step < 0:
+            raise ValueError(f"RenderConfig.tiles_per_step must be >= 0, got {self.tiles_per_step}")
+        for name in ("tile", "batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"RenderConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.max_dist > 0:
@@ -726,7 +733,8 @@ def _render_core(geoms, T_world_cam, K, accel, *, width, height, config, groups)
         inst = jnp.where(hit, rows.instance, -1).astype(jnp.int32)
         return rgb, depth, seg.astype(jnp.int32), inst
 
-    outs = jax.lax.map(one, jnp.arange(B * C * per_cam), batch_size=config.tiles_per_step if config.tiles_per_step > 1 else None)
+    steps = min(config.tiles_per_step or _default_steps(), B * C * per_cam)
+    outs = jax.lax.map(one, jnp.arange(B * C * per_cam), batch_size=steps if steps > 1 else None)
 
     def untile(x):
         x = x.reshape((B, C, ny, nx, ts, ts) + x.shape[2:])

@@ -218,10 +218,10 @@ class MontageConfig:
     height: int = 224
     gif_width: int = 200
     gif_height: int = 112
-    gif_frames: int = 16
+    gif_frames: int = 12
     vehicles: int = 8
     pedestrians: int = 6
-    shadows: bool = True
+    shadows: bool = True  # montage only; the GIF renders without (half the cost)
 
 
 def _scene_frames(cfg: MontageConfig):
@@ -278,7 +278,7 @@ def make_montage(cfg: MontageConfig) -> dict[str, Path]:
     Kg = sensors.with_resolution(rig, cfg.gif_width, cfg.gif_height).K
     logger.info("rendering %d GIF frames at %dx%d", len(frames), cfg.gif_width, cfg.gif_height)
     gif = render.render(at(dyn, frames), traj.T_world_cam[frames], Kg, cfg.gif_width, cfg.gif_height,
-                        accel=accel, config=rcfg)
+                        accel=accel, config=dataclasses.replace(rcfg, shadows=False))
     rgb = np.asarray(gif["rgb"])
     pics = [
         montage(rgb[i], title=f"t = {float(traj.time[f]):4.1f} s  articulation {math.degrees(float(traj.articulation[f])):+5.1f} deg")

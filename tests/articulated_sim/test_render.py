@@ -221,9 +221,13 @@ def test_dashed_marking_paints_dashes_and_segments_gaps_as_road(world_images):
 
 def test_batch_matches_single_scene(world_images):
     T, K = _cams()
-    single = R.render(_world(1), T, K, W, H, config=R.RenderConfig(fog_distance=0.0))
-    for k in ("rgb", "depth", "seg", "instance"):
+    # Several tiles per lax.map step: the vmapped-bundle path that accelerators take by default.
+    single = R.render(_world(1), T, K, W, H, config=R.RenderConfig(fog_distance=0.0, tiles_per_step=3))
+    for k in ("seg", "instance"):
         np.testing.assert_array_equal(np.asarray(single[k]), world_images[k][1])
+    np.testing.assert_allclose(np.asarray(single["depth"]), world_images["depth"][1], rtol=1e-6)
+    diff = np.abs(np.asarray(single["rgb"]).astype(int) - world_images["rgb"][1].astype(int))
+    assert diff.max() <= 1
 
 
 def test_shadows_darken_ground_under_the_ball():
