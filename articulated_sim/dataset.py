@@ -47,7 +47,7 @@ from articulated_sim.nuscenes import export, reader
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # bump when the output of a config changes: old folders then refuse to resume
 MAP_RESOLUTION = export.MAP_RESOLUTION
 TURNING = tuple(m for m in scenarios.MANEUVERS if m != "straight")
 
@@ -279,10 +279,49 @@ def _rollout_chunks(cfg: DatasetConfig, trailer_of: list[str]) -> list[tuple[str
     return chunks
 
 
+class _Lock:
+    """``<out>/.lock`` holding our pid: two generators writing one folder would redo each other's scenes."""
+
+    def __init__(self, out: str):
+        self.path = os.path.join(out, ".lock")
+
+    def __enter__(self):
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            with open(self.path) as f:
+                pid = int(f.read().strip() or 0)
+            if pid and _alive(pid):
+                raise ValueError(f"another generator (pid {pid}) is writing {os.path.dirname(self.path)}") from None
+            os.remove(self.path)  # left by a run that was killed
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return self
+
+    def __exit__(self, *exc):
+        os.remove(self.path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def generate(cfg: DatasetConfig, out: str, progress: bool = True) -> dict[str, int]:
     """Generate (or resume) the dataset at ``out``; returns the record counts per table."""
     cfg.validate()
     os.makedirs(out, exist_ok=True)
+    with _Lock(out):
+        return _generate(cfg, out, progress)
+
+
+def _generate(cfg: DatasetConfig, out: str, progress: bool) -> dict[str, int]:
     config_path = os.path.join(out, "generator_config.json")
     cfg_json = dataclasses.asdict(cfg) | {"generator_version": GENERATOR_VERSION}
     if os.path.isfile(config_path):
@@ -300,7 +339,8 @@ def generate(cfg: DatasetConfig, out: str, progress: bool = True) -> dict[str, i
     town_list = [towns.build_town(town_of[i], _scene_keys(cfg.seed, i)["town"], scenarios.reference_path(_take(sc, i)))
                  for i in tqdm(range(cfg.scenes), desc="towns", disable=not progress, dynamic_ncols=True)]
     slots = type_slots(town_list)
-    done = set(export.complete_scenes(out))
+    # A scene counts as done only with its map: both are needed by finalize.
+    done = {n for n in export.complete_scenes(out) if os.path.isfile(os.path.join(out, "maps", n, "meta.json"))}
     todo = [i for i in range(cfg.scenes) if scene_name(i) not in done]
     log.info("%d of %d scenes to generate in %s", len(todo), cfg.scenes, out)
     lidar_cfg = lidar.LidarConfig(channels=cfg.lidar_channels, azimuth_steps=cfg.lidar_azimuths)

@@ -141,3 +141,18 @@ def test_cli_overrides_and_refuses_a_changed_config(tmp_path):
     (out / "generator_config.json").write_text(json.dumps(dataclasses.asdict(cfg) | {"generator_version": 0}))
     with pytest.raises(ValueError, match="another configuration"):
         dataset.generate(cfg, str(out), progress=False)
+
+
+def test_one_generator_per_folder(tmp_path):
+    cfg = dataset.PRESETS["mini"]
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / ".lock").write_text(str(os.getpid()))  # a live writer
+    with pytest.raises(ValueError, match="another generator"):
+        dataset.generate(cfg, str(out), progress=False)
+    # A lock left by a killed run is taken over (here the run then stops at the config check).
+    (out / ".lock").write_text("999999999")
+    (out / "generator_config.json").write_text("{}")
+    with pytest.raises(ValueError, match="another configuration"):
+        dataset.generate(cfg, str(out), progress=False)
+    assert not (out / ".lock").exists()
