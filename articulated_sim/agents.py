@@ -75,6 +75,7 @@ class AgentConfig:
     comfort_decel: float = 2.5  # m/s^2, IDM b
     max_decel: float = 9.0  # m/s^2, physical braking limit
     look_ahead: float = 40.0  # m
+    path_lane_weight: float = 3.0  # how much likelier a lane of the truck's road is (the cameras see it)
     lateral_margin: float = 0.5  # m each side of the agent's corridor
     truck: TruckFootprint = TruckFootprint()
 
@@ -92,7 +93,7 @@ class AgentConfig:
         mix = np.asarray(self.vehicle_mix, float)
         if mix.shape != (3,) or np.any(mix < 0) or mix.sum() <= 0:
             raise ValueError(f"vehicle_mix must be 3 non-negative weights, got {self.vehicle_mix}")
-        for name in ("time_headway", "max_accel", "comfort_decel", "max_decel", "look_ahead"):
+        for name in ("time_headway", "max_accel", "comfort_decel", "max_decel", "look_ahead", "path_lane_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"AgentConfig.{name} must be positive, got {getattr(self, name)}")
 
@@ -196,7 +197,8 @@ def _spawn(lanes: RoadNetwork, key: jax.Array, config: AgentConfig, duration: fl
     length = jnp.asarray(lanes.length)
     want = jnp.where(cat == PEDESTRIAN, LANE_SIDEWALK, LANE_VEHICLE)
     ok = valid_lane[None, :] & (kind[None, :] == want[:, None])  # (A, L)
-    logits = jnp.where(ok, jnp.log(jnp.maximum(length, 1.0))[None, :], -jnp.inf)
+    weight = jnp.log(jnp.maximum(length, 1.0)) + jnp.where(jnp.asarray(lanes.on_path), jnp.log(config.path_lane_weight), 0.0)
+    logits = jnp.where(ok, weight[None, :], -jnp.inf)
     has_lane = ok.any(axis=1)
     lane = jax.random.categorical(k_lane, jnp.where(has_lane[:, None], logits, 0.0), axis=-1).astype(jnp.int32)
 

@@ -236,6 +236,10 @@ class SemanticMap:
     resolution: float  # m per pixel
     names: tuple[str, ...] = MAP_LAYERS
 
+    def layer_dict(self) -> dict[str, np.ndarray]:
+        """``{layer name: (H, W) bool}``, as ``nuscenes.export.TownMap.layers`` takes them."""
+        return {name: self.layers[i] for i, name in enumerate(self.names)}
+
     def world_to_pixel(self, xy: np.ndarray) -> np.ndarray:
         """``(..., 2)`` world xy -> ``(..., 2)`` integer (row, col)."""
         h = self.layers.shape[1]

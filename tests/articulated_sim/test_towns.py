@@ -127,6 +127,7 @@ def test_raster_frame_and_layers(built):
     np.testing.assert_array_equal(smap.world_to_pixel(np.array([x0 + 0.01, y0 + 0.01])), [H - 1, 0])
     for layer in ("drivable_area", "walkway", "road_divider", "ped_crossing"):
         assert smap.layers[towns.LAYER_ID[layer]].any(), layer
+    np.testing.assert_array_equal(smap.layer_dict()["walkway"], smap.layers[towns.LAYER_ID["walkway"]])
     # Sidewalks are cut where roads run; building centers are never drivable.
     drive = smap.layers[towns.LAYER_ID["drivable_area"]]
     walk = smap.layers[towns.LAYER_ID["walkway"]]
