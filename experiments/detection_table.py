@@ -1,0 +1,152 @@
+"""The paper's Table 2 (3D detection per calibration source) and its per-scenario tables.
+
+    python -m experiments.detection_table --data data/mini --split all --out runs/detection_mini
+    python -m experiments.detection_table --data data/stt4at --split val --out runs/detection \\
+        --source "dCAP (w/ CCA, w/ CTA)=runs/default/pred_val.npz" --source "GNSS-IMU KF=runs/kf_val.npz"
+
+Rows: Static Calibration (the straightest frame of the train split, held fixed), Tractor only
+(the trailer cameras dropped), every ``--source NAME=FILE.npz`` (``T_front_rear`` keyed by
+``sample_token``, or ``scene`` + ``frame``: see ``dcap_jax.perception.export.load_source_file``;
+``save_source_file`` writes them), ground truth perturbed by each ``--perturb DEG,M`` (an error of
+exactly DEG degrees and M meters on the rear camera), and GT (upper bound) last. Every source runs
+through the same simulated camera detector (``dcap_jax.perception.detector``) and the devkit's
+DetectionEval; ``--bevformer`` also writes, per source, the nuScenes-format copy with the
+source's extrinsics and BEVFormer's ``nuscenes_infos_temporal_val.pkl`` under ``<out>/sources/``.
+
+Writes ``<out>/table.md`` (Table 2, then one table per scenario), ``<out>/metrics.json`` and the
+devkit's summaries under ``<out>/eval/``. On data/mini (8 scenes, 160 frames, ``--split all``)
+expect about a minute per source on a 2-core CPU, mAP highest for GT and falling with the
+perturbation size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import sys
+import time
+
+import numpy as np
+
+from dcap_jax.baselines import static
+from dcap_jax.perception import bevformer, detector, evaluate, export
+
+log = logging.getLogger("experiments.detection_table")
+
+
+def articulation_of(view: export.DatasetView) -> np.ndarray:
+    """Per-frame articulation (rad) from the export's trailer_pose table. ``-> (N,)``."""
+    by_sample = {p["sample_token"]: p["articulation"] for p in view.tables.get("trailer_pose", [])}
+    missing = [t for t in view.sample_token if t not in by_sample]
+    if missing:
+        raise ValueError(f"{view.root}: no trailer_pose record for samples {missing[:3]}")
+    return np.asarray([by_sample[t] for t in view.sample_token], np.float64)
+
+
+def static_source(view: export.DatasetView, calib_split: str) -> export.CalibrationSource:
+    """The paper's static calibration: measured once on the calibration split's straightest frame."""
+    try:
+        calib = export.load_view(view.root, calib_split, view.version)
+    except ValueError:
+        log.warning("split %r unavailable; static calibration measured on the evaluated frames", calib_split)
+        calib = view
+    T = static.static_calibration(calib.T_front_rear, articulation_of(calib))
+    return export.source_from_predictions(view, "Static Calibration", static.predict(T, len(view)))
+
+
+def parse_perturb(text: str) -> tuple[float, float]:
+    try:
+        deg, m = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--perturb wants DEG,M (e.g. 1,0.1), got {text!r}") from None
+    return deg, m
+
+
+def parse_source(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--source wants NAME=FILE.npz, got {text!r}")
+    name, path = text.split("=", 1)
+    return name.strip(), path.strip()
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower()
+
+
+def build_sources(view: export.DatasetView, args: argparse.Namespace) -> list[export.CalibrationSource]:
+    """All rows, validated (rigid, complete, inside the split) before anything is evaluated."""
+    sources = [static_source(view, args.calib_split), export.tractor_only_source(view)]
+    sources += [export.load_source_file(view, name, path) for name, path in args.source]
+    sources += [export.perturbed_source(view, d, m, seed=args.seed) for d, m in args.perturb]
+    sources.append(export.ground_truth_source(view))
+    names = [s.name for s in sources]
+    if len(set(names)) != len(names):
+        raise ValueError(f"source names must be unique, got {names}")
+    return sources
+
+
+def run(args: argparse.Namespace) -> dict:
+    from nuscenes.nuscenes import NuScenes
+
+    cfg = detector.DetectorConfig(depth_noise=args.depth_noise, lifting=args.lifting, seed=args.seed)
+    cfg.validate()
+    view = export.load_view(args.data, args.split)
+    sources = build_sources(view, args)
+    os.makedirs(args.out, exist_ok=True)
+    nusc = NuScenes(view.version, args.data, verbose=False)
+    obs = detector.observe(view, cfg)
+    log.info("%d frames, %d sightings (%s)", len(view), len(obs.row), detector.camera_counts(obs))
+    groups = evaluate.scenario_groups(view)
+    out: dict[str, dict] = {}
+    for src in sources:
+        t0 = time.time()
+        results = detector.lift(view, obs, src, cfg)
+        out[src.name] = evaluate.evaluate(nusc, view, results, os.path.join(args.out, "eval", _slug(src.name)), groups)
+        log.info("%s: mAP %.4f NDS %.4f (%.0f s)", src.name, out[src.name]["all"]["AP"], out[src.name]["all"]["NDS"],
+                 time.time() - t0)
+        if args.bevformer:
+            folder = os.path.join(args.out, "sources", _slug(src.name))
+            copy = export.export_nuscenes(view, src, os.path.join(folder, "nuscenes"), overwrite=True)
+            infos = bevformer.create_infos(NuScenes(view.version, copy, verbose=False))
+            bevformer.write_infos(os.path.join(folder, "nuscenes_infos_temporal_val.pkl"), infos)
+
+    md = [evaluate.format_table({k: v["all"] for k, v in out.items()},
+                                title=f"Table 2: 3D detection, {args.data} split {args.split} ({len(view)} frames)")]
+    for g in groups:
+        md.append(evaluate.format_table({k: v[g] for k, v in out.items()}, title=f"Scenario: {g} ({len(groups[g])} frames)"))
+    md.append(f"Detector: {json.dumps(cfg.__dict__)}; classes: {evaluate.classes_present(view)}\n")
+    text = "\n".join(md)
+    for name, content in (("table.md", text), ("metrics.json", json.dumps(out, indent=1))):
+        path = os.path.join(args.out, name)
+        with open(path + ".tmp", "w") as f:
+            f.write(content)
+        os.replace(path + ".tmp", path)
+    return {"markdown": text, "metrics": out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    p = argparse.ArgumentParser(prog="python -m experiments.detection_table", description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="exported benchmark root")
+    p.add_argument("--split", default="val", help="splits.json key, train/val, or all")
+    p.add_argument("--calib-split", dest="calib_split", default="train", help="where static calibration is measured")
+    p.add_argument("--out", required=True)
+    p.add_argument("--source", type=parse_source, action="append", default=[], help="NAME=FILE.npz, repeatable")
+    p.add_argument("--perturb", type=parse_perturb, action="append", default=None, help="DEG,M, repeatable")
+    p.add_argument("--lifting", choices=("depth", "ground"), default="depth")
+    p.add_argument("--depth-noise", dest="depth_noise", type=float, default=detector.DetectorConfig.depth_noise)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bevformer", action="store_true", help="also write nuScenes copies and BEVFormer infos per source")
+    args = p.parse_args(argv)
+    if args.perturb is None:
+        args.perturb = [(0.5, 0.05), (1.0, 0.1), (2.0, 0.2), (5.0, 0.5)]
+    result = run(args)
+    sys.stdout.write(result["markdown"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
