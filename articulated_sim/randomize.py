@@ -96,8 +96,8 @@ def domain_randomize(model: TruckModel, keys: jax.Array, rcfg: RandomizeConfig =
     new_leaves, axes = [], []
     for i in range(len(leaves)):
         stack = np.stack([np.asarray(vl[i]) for vl in variant_leaves])
-        if all(np.array_equal(stack[0], other) for other in stack[1:]):
-            new_leaves.append(jnp.asarray(stack[0]))
+        if all(np.array_equal(np.asarray(leaves[i]), other) for other in stack):
+            new_leaves.append(leaves[i])  # the input's own leaf: its identity keys the compile cache
             axes.append(None)
         else:
             new_leaves.append(jnp.asarray(stack)[type_idx])

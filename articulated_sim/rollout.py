@@ -26,8 +26,6 @@ the tractor suspension and the trailer axle: small pitch/roll/heave of the inter
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -202,29 +200,68 @@ def assemble_trajectory(model: TruckModel, scenario: Scenario, rec: dict[str, ja
     )
 
 
-rollout_jit = jax.jit(rollout, static_argnames=("settle_s",))
-"""``rollout`` compiled for one scenario (recompiles per model config and frame count)."""
+# MJX runs ~40x slower when the model's index arrays are traced jit arguments instead of
+# constants (measured: N=16, 80 frames, 57.7 s vs 1.5 s on the 2-core CPU), so the compiled
+# entry points below close over every model leaf that is shared by the batch and pass only the
+# randomized leaves. Compiled functions are cached on the identity of the shared leaves.
+_COMPILED: dict[tuple, tuple[list, object]] = {}
 
 
-@functools.partial(jax.jit, static_argnames=("settle_s",))
+def _compiled(model: TruckModel, batched: tuple[bool, ...], vmapped: bool, settle_s: float):
+    leaves, treedef = jax.tree.flatten(model)
+    shared = [leaf for leaf, b in zip(leaves, batched) if not b]
+    key = (treedef, batched, vmapped, settle_s, tuple(id(x) for x in shared))
+    hit = _COMPILED.get(key)
+    if hit is not None:
+        return hit[1]
+
+    def run(batched_leaves, scenario, rng):
+        it = iter(batched_leaves)
+        full = [next(it) if b else leaf for leaf, b in zip(leaves, batched)]
+        return rollout(jax.tree.unflatten(treedef, full), scenario, rng, settle_s)
+
+    fn = jax.jit(jax.vmap(run) if vmapped else run)
+    _COMPILED[key] = (shared, fn)  # holding the leaves keeps their ids from being reused
+    return fn
+
+
+def rollout_jit(model: TruckModel, scenario: Scenario, key: jax.Array, settle_s: float = SETTLE_S
+                ) -> types.Trajectory:
+    """``rollout`` compiled for one scenario (the model is a compile-time constant)."""
+    batched = (False,) * len(jax.tree.leaves(model))
+    return _compiled(model, batched, False, settle_s)([], scenario, key)
+
+
 def rollout_batch(model: TruckModel, scenarios: Scenario, keys: jax.Array, settle_s: float = SETTLE_S
                   ) -> types.Trajectory:
-    """``vmap(rollout)`` over a batch of scenarios (N, ...) and keys (N,), one shared model -> (N, T, ...)."""
-    return jax.vmap(rollout, in_axes=(None, 0, 0, None))(model, scenarios, keys, settle_s)
-
-
-@functools.lru_cache(maxsize=8)
-def _randomized_fn(axes_def, axes_leaves: tuple, settle_s: float):
-    in_axes = jax.tree.unflatten(axes_def, axes_leaves)
-    return jax.jit(jax.vmap(rollout, in_axes=(in_axes, 0, 0, None)), static_argnums=3)
+    """``jit(vmap(rollout))`` over scenarios (N, ...) and keys (N,) with one shared model -> (N, T, ...)."""
+    _check_batch(scenarios, keys)
+    batched = (False,) * len(jax.tree.leaves(model))
+    return _compiled(model, batched, True, settle_s)([], scenarios, keys)
 
 
 def rollout_randomized(model_v: TruckModel, in_axes: TruckModel, scenarios: Scenario, keys: jax.Array,
                        settle_s: float = SETTLE_S) -> types.Trajectory:
-    """Batched rollout over per-sample models from :func:`randomize.domain_randomize` -> (N, T, ...)."""
-    leaves, axes_def = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)
-    fn = _randomized_fn(axes_def, tuple(leaves), settle_s)
-    return fn(model_v, scenarios, keys, settle_s)
+    """Batched rollout over per-sample models from :func:`randomize.domain_randomize` -> (N, T, ...).
+
+    Equivalent to ``jax.vmap(rollout, in_axes=(in_axes, 0, 0))``, compiled with the shared leaves
+    as constants (the randomized leaves are arguments, so new draws reuse the compiled code).
+    """
+    _check_batch(scenarios, keys)
+    leaves = jax.tree.leaves(model_v)
+    axes = jax.tree.leaves(in_axes, is_leaf=lambda x: x is None)
+    if len(axes) != len(leaves) or any(a not in (None, 0) for a in axes):
+        raise ValueError("in_axes must mirror model_v with 0 (batched) or None (shared) per leaf")
+    batched = tuple(a == 0 for a in axes)
+    fn = _compiled(model_v, batched, True, settle_s)
+    return fn([leaf for leaf, b in zip(leaves, batched) if b], scenarios, keys)
+
+
+def _check_batch(scenarios: Scenario, keys: jax.Array) -> None:
+    if scenarios.frame_s.ndim != 2:
+        raise ValueError(f"expected a batch of scenarios (stack_scenarios), got frame_s {scenarios.frame_s.shape}")
+    if keys.shape[:1] != scenarios.frame_s.shape[:1]:
+        raise ValueError(f"need one key per scenario: {keys.shape[0]} keys for {scenarios.frame_s.shape[0]} scenarios")
 
 
 def offaxle_articulation(velocity: jax.Array, yaw_rate: jax.Array, beta0: jax.Array, kingpin_to_axle: jax.Array,

@@ -348,15 +348,22 @@ def sample_scenarios(key: jax.Array, n: int, duration: float = 20.0, cfg: TruckC
     rng.shuffle(names)
     out = []
     for name in names:
-        for _ in range(200):
+        sc = None
+        for _ in range(100):
             params = _draw(name, rng, cfg)
-            direction = int(rng.choice([-1, 1]))
-            lead = rng.uniform(5.0, 20.0)
-            try:
-                out.append(make_scenario(name, direction=direction, duration=duration, lead=lead, cfg=cfg, **params))
+            kwargs = dict(direction=int(rng.choice([-1, 1])), duration=duration, lead=rng.uniform(5.0, 20.0), cfg=cfg)
+            # A maneuver too long for the duration is driven faster, up to the lateral limit.
+            for _ in range(12):
+                try:
+                    sc = make_scenario(name, **kwargs, **params)
+                    break
+                except ValueError as e:
+                    if "does not fit" not in str(e):
+                        break
+                    params["speed"] *= 1.1
+            if sc is not None:
                 break
-            except ValueError:
-                continue
-        else:
+        if sc is None:
             raise ValueError(f"could not fit a {name} scenario into {duration} s; use a longer duration")
+        out.append(sc)
     return stack_scenarios(out)
