@@ -267,3 +267,28 @@ def test_table_has_the_papers_columns_with_gt_last(sweep):
     lines = md.strip().splitlines()
     assert lines[0].split("|")[2:-1] == [f" {c} " for c in evaluate.TABLE_COLUMNS]
     assert lines[-1].startswith("| GT (upper bound) |") and len(lines) == 2 + len(sweep)
+
+
+def test_detection_table_script_rows_and_bad_source(view, tmp_path):
+    from experiments import detection_table
+
+    path = str(tmp_path / "mine.npz")
+    export.save_source_file(path, view, view.T_front_rear)
+    out = str(tmp_path / "table")
+    detection_table.main(["--data", view.root, "--split", "all", "--out", out, "--perturb", "5,0.5",
+                          "--source", f"mine={path}", "--depth-noise", "0"])
+    with open(os.path.join(out, "metrics.json")) as f:
+        m = json.load(f)
+    assert list(m) == ["Static Calibration", "Tractor only", "mine", "Perturbed GT (5 deg, 0.5 m)", "GT (upper bound)"]
+    assert m["mine"]["all"]["AP"] == pytest.approx(m["GT (upper bound)"]["all"]["AP"], abs=1e-9)
+    assert m["Perturbed GT (5 deg, 0.5 m)"]["all"]["AP"] < m["GT (upper bound)"]["all"]["AP"]
+    assert os.path.isfile(os.path.join(out, "table.md"))
+
+    bad = view.T_front_rear.copy()
+    bad[:, :3, :3] *= 2.0
+    export_path = str(tmp_path / "bad.npz")
+    np.savez(export_path, T_front_rear=bad, sample_token=view.sample_token.astype(str))
+    out2 = str(tmp_path / "table2")
+    with pytest.raises(ValueError, match="source bad.*not a rigid"):
+        detection_table.main(["--data", view.root, "--split", "all", "--out", out2, "--source", f"bad={export_path}"])
+    assert not os.path.exists(out2)
