@@ -295,55 +295,57 @@ def _units32(scene: SceneData) -> tuple[kalman.GnssImu, kalman.GnssImu]:
     return cast(scene.tractor), cast(scene.trailer)
 
 
-_kf = jax.jit(kalman.gnss_imu_kf, static_argnames="dt")
-_gnss_hitch = jax.jit(kalman.gnss_hitch_estimator, static_argnames="dt")
-_kin = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
-_kin_corr = jax.jit(hitch.hitch_kinematics_corrected, static_argnames="dt")
-_from_beta = jax.jit(hitch.front_rear_from_articulation)
-
-
-def hitch_bearing_articulation(scene: SceneData, noise: kalman.KFNoise = kalman.KFNoise()) -> tuple[np.ndarray, np.ndarray]:
-    """Raw articulation measurements from the GNSS units: ``(beta (T,), std (T,))``.
+def hitch_bearing_articulation(tractor: kalman.GnssImu, trailer: kalman.GnssImu, geom: hitch.HitchGeometry,
+                               noise: kalman.KFNoise = kalman.KFNoise()) -> tuple[jax.Array, jax.Array]:
+    """Raw articulation measurements from the two GNSS units: ``(beta (T,), std (T,))``.
 
     The tractor heading is its unit's (mount-corrected) heading; the trailer yaw is the bearing of
     the trailer antenna seen from the hitch point placed by the tractor antenna. The tractor's
-    2 deg heading noise dominates the std; the kinematic filter smooths it.
+    2 deg heading noise dominates the std; the kinematic filter smooths it. Pure jnp: vmaps.
     """
-    require_sensors(scene, need_gnss=True)
-    g = scene.geometry
-    ant_tr = np.asarray(g.T_tractor_gnss, np.float64)
-    yaw_tr = np.asarray(scene.tractor.heading) - np.arctan2(ant_tr[1, 0], ant_tr[0, 0])
-    c, s = np.cos(yaw_tr), np.sin(yaw_tr)
-    lever = np.asarray(g.hitch_in_tractor, np.float64)[:2] - ant_tr[:2, 3]
-    hitch_xy = np.asarray(scene.tractor.position)[:, :2] + np.stack([c * lever[0] - s * lever[1],
-                                                                     s * lever[0] + c * lever[1]], -1)
-    d = np.asarray(scene.trailer.position)[:, :2] - hitch_xy
-    ant = np.asarray(g.T_trailer_gnss, np.float64)[:2, 3] - np.asarray(g.kingpin_in_trailer, np.float64)[:2]
-    yaw_tl = np.arctan2(d[:, 1], d[:, 0]) - np.arctan2(ant[1], ant[0])
-    beta = np.asarray(geo.wrap_angle(jnp.asarray(yaw_tr - yaw_tl)))
-    baseline = np.maximum(np.linalg.norm(d, axis=-1), 1.0)
-    std = np.sqrt(noise.gnss_heading**2 + 2.0 * (noise.gnss_pos / baseline) ** 2)
-    return beta, std
+    yaw_tr = tractor.heading - geo.yaw_of(geom.T_tractor_gnss[:3, :3])
+    c, s = jnp.cos(yaw_tr), jnp.sin(yaw_tr)
+    lever = geom.hitch_in_tractor[:2] - geom.T_tractor_gnss[:2, 3]
+    hitch_xy = tractor.position[:, :2] + jnp.stack([c * lever[0] - s * lever[1], s * lever[0] + c * lever[1]], -1)
+    d = trailer.position[:, :2] - hitch_xy
+    ant = geom.T_trailer_gnss[:2, 3] - geom.kingpin_in_trailer[:2]
+    yaw_tl = jnp.arctan2(d[:, 1], d[:, 0]) - jnp.arctan2(ant[1], ant[0])
+    baseline = jnp.maximum(jnp.linalg.norm(d, axis=-1), 1.0)
+    std = jnp.sqrt(noise.gnss_heading**2 + 2.0 * (noise.gnss_pos / baseline) ** 2)
+    return geo.wrap_angle(yaw_tr - yaw_tl), std
+
+
+def image_free_baselines(tractor: kalman.GnssImu, trailer: kalman.GnssImu, geom: hitch.HitchGeometry,
+                         speed: jax.Array, yaw_rate: jax.Array, T_static: jax.Array, dt: float = 0.1
+                         ) -> dict[str, jax.Array]:
+    """Every baseline that needs no image, on one sequence: ``{row name: T_front_rear (T, 4, 4)}``.
+
+    ``speed (T,)`` and ``yaw_rate (T,)`` are the tractor's odometry, ``T_static (4, 4)`` the static
+    calibration. Pure: jit it with ``dt`` static, vmap it over sequences (see experiments/sweep.py).
+    """
+    beta_meas, std = hitch_bearing_articulation(tractor, trailer, geom)
+    # Odometry alone cannot know the articulation at the start: it starts from the first GNSS fix.
+    beta_kin = hitch.hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=beta_meas[0])
+    beta_corr = hitch.hitch_kinematics_corrected(speed, yaw_rate, beta_meas, std, geom, dt=dt)
+    return {
+        STATIC: jnp.broadcast_to(T_static, (speed.shape[0], 4, 4)),
+        KF: kalman.gnss_imu_kf(tractor, trailer, geom, dt=dt),
+        GNSS_HITCH: kalman.gnss_hitch_estimator(tractor, trailer, geom, dt=dt),
+        KINEMATICS: hitch.front_rear_from_articulation(beta_kin, geom),
+        KINEMATICS_GNSS: hitch.front_rear_from_articulation(beta_corr, geom),
+    }
+
+
+image_free_baselines_jit = jax.jit(image_free_baselines, static_argnames="dt")
 
 
 def scene_baselines(scene: SceneData, T_static: np.ndarray) -> dict[str, np.ndarray]:
-    """All image-free baselines on one scene: ``{row name: T_front_rear (T, 4, 4)}`` (float64)."""
+    """:func:`image_free_baselines` on one exported scene (float64 numpy out)."""
     require_sensors(scene, need_gnss=True)
-    T = len(scene.rows)
     tractor, trailer = _units32(scene)
-    g, dt = scene.geometry, scene.dt
-    speed, yaw_rate = jnp.asarray(scene.speed, jnp.float32), jnp.asarray(scene.yaw_rate, jnp.float32)
-    beta_meas, std = hitch_bearing_articulation(scene)
-    # Odometry alone cannot know the articulation at the start: it starts from the first GNSS fix.
-    beta_kin = _kin(speed, yaw_rate, g, dt=dt, beta0=jnp.float32(beta_meas[0]))
-    beta_corr = _kin_corr(speed, yaw_rate, jnp.asarray(beta_meas, jnp.float32), jnp.asarray(std, jnp.float32), g, dt=dt)
-    out = {
-        STATIC: static.predict(T_static, T),
-        KF: _kf(tractor, trailer, g, dt=dt),
-        GNSS_HITCH: _gnss_hitch(tractor, trailer, g, dt=dt),
-        KINEMATICS: _from_beta(beta_kin, g),
-        KINEMATICS_GNSS: _from_beta(beta_corr, g),
-    }
+    out = image_free_baselines_jit(tractor, trailer, scene.geometry, jnp.asarray(scene.speed, jnp.float32),
+                                   jnp.asarray(scene.yaw_rate, jnp.float32), jnp.asarray(T_static, jnp.float32),
+                                   dt=scene.dt)
     return {k: np.asarray(v, np.float64) for k, v in out.items()}
 
 

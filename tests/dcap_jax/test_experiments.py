@@ -141,3 +141,110 @@ def test_normalized_poses_round_trip_and_scale_alignment(splits, export_root, tm
     np.savez(bad, T_world_cam=T_world_cam[:, :3], scene=val.scene_name.astype(str), frame_index=val.frame_index)
     with pytest.raises(ValueError, match="T_world_cam must be"):
         sources.load_normalized_poses(bad)
+
+
+@pytest.fixture(scope="module")
+def experiment_outputs(export_root, tmp_path_factory):
+    from experiments import plots, pose_table
+
+    root, _ = export_root
+    out = tmp_path_factory.mktemp("results")
+    result = pose_table.collect(root, "all", runs=[str(out / "no_such_run")])
+    paths = pose_table.write_outputs(str(out), result)
+    return out, result, paths, plots.make_all(str(out))
+
+
+def test_pose_table_lists_every_baseline_and_notes_missing_runs(experiment_outputs):
+    out, result, paths, _ = experiment_outputs
+    md = paths["md"].read_text()
+    for name in sources.BASELINES:
+        assert f"| {name} |" in md
+    assert "skipped" in md and "no_such_run" in md
+    rows = paths["csv"].read_text().strip().splitlines()
+    assert rows[0].startswith("method,dT") and len(rows) == 1 + len(sources.BASELINES)
+    # The table's numbers are the metrics of the saved predictions.
+    from experiments.scenario_tables import load_predictions
+
+    pred = load_predictions(str(out))
+    i = list(pred["methods"]).index(sources.GNSS_HITCH)
+    dT = metrics.summarize(metrics.pose_errors(pred["T_pred"][i], pred["T_gt"]))["dT"]
+    row = next(r for r in rows if r.startswith(sources.GNSS_HITCH + ","))
+    assert float(row.split(",")[1]) == pytest.approx(dT, rel=1e-9)
+
+
+def test_scenario_tables_split_by_maneuver(experiment_outputs):
+    from experiments import scenario_tables
+
+    out, result, _, _ = experiment_outputs
+    pred = scenario_tables.load_predictions(str(out))
+    # The synthetic maneuvers are "straight" and "single_turn": only Straight has frames.
+    pred["maneuver"] = np.where(pred["frame_index"] < NUM_FRAMES // 2, "straight", "u_turn")
+    rows = scenario_tables.scenario_rows(pred)
+    assert rows["Straight"][sources.STATIC]["n"] == rows["U-turn"][sources.STATIC]["n"] > 0
+    assert rows["Roundabout"][sources.STATIC]["n"] == 0
+    md, csv_text = scenario_tables.render(rows)
+    assert "No Roundabout frame" in md and "### U-turn" in md
+    assert csv_text.count("Straight,") == len(sources.BASELINES)
+
+
+def test_plots_are_written(experiment_outputs):
+    _, _, _, pngs = experiment_outputs
+    names = {p.name for p in pngs}
+    assert {"error_vs_articulation.png", "error_distributions.png"} <= names
+    for p in pngs:
+        assert p.stat().st_size > 5000
+
+
+def test_implied_articulation_inverts_the_hitch_model(splits):
+    from dcap_jax.baselines import hitch
+    from experiments.plots import implied_articulation
+
+    g = splits[1].scenes[0].geometry
+    beta = np.linspace(-1.2, 1.2, 7)
+    T = np.asarray(hitch.front_rear_from_articulation(jax.numpy.asarray(beta, jax.numpy.float32), g), np.float64)
+    mounts = [np.broadcast_to(np.asarray(m, np.float64), (7, 4, 4)) for m in (g.T_tractor_front, g.T_trailer_rear)]
+    assert implied_articulation(T, *mounts) == pytest.approx(beta, abs=1e-5)
+
+
+def test_colmap_failures_are_counted_not_raised(splits):
+    pytest.importorskip("pycolmap")
+    from dcap_jax.baselines import colmap
+
+    _, val = splits
+    # The synthetic images are flat colors: SIFT finds nothing, COLMAP must report it per window.
+    res = colmap.reconstruct_split(val, window=10, progress=False)
+    assert len(res.windows) == sum(-(-len(s.rows) // 10) for s in val.scenes)
+    assert all(w.status != "ok" and w.frames_posed == 0 for w in res.windows)
+    T, valid = sources.align_normalized(res.poses, val)
+    assert not valid.any()
+    assert f"0 of {len(res.windows)} windows reconstructed" in res.summary()
+    with pytest.raises(ValueError, match="6"):
+        colmap.reconstruct_window(np.asarray([["a.jpg"]]), np.eye(3)[None].repeat(6, 0))
+
+
+def test_sweep_evaluates_vmapped_cells_and_rejects_undrivable_ones(export_root):
+    import jax.numpy as jnp
+
+    from dcap_jax.baselines import hitch
+    from experiments import sweep
+
+    _, truth = export_root
+    trajs = [truth[f"scene-{i:04d}"][0] for i in (0, 4)]
+    rig = truth["scene-0000"][1]
+    batch = jax.tree.map(lambda *x: jnp.asarray(np.stack(x), jnp.float32), *trajs)
+    geom = hitch.HitchGeometry(
+        hitch_in_tractor=jnp.array([synthetic.HITCH_X, 0.0, 1.2]), kingpin_in_trailer=jnp.array([synthetic.L2, 0.0, 1.2]),
+        T_tractor_front=jnp.asarray(rig.T_tractor_cam[0], jnp.float32), T_trailer_rear=jnp.asarray(rig.T_trailer_cam[3], jnp.float32),
+        T_tractor_gnss=gnss.unit_mounts()[0], T_trailer_gnss=gnss.unit_mounts()[1])
+    geoms = jax.tree.map(lambda x: jnp.stack([x, x]), geom)
+    errors = sweep.evaluate_cells(batch, geoms, jax.random.key(0))
+    assert set(errors) == set(sources.BASELINES)
+    for e in errors.values():
+        assert e["dT"].shape == (2,) and np.all(np.isfinite(e["dT"]))
+    # The tighter turn (scene 4) articulates more: static calibration must get worse there.
+    assert errors[sources.STATIC]["dT"][1] > errors[sources.STATIC]["dT"][0]
+    assert np.all(errors[sources.GNSS_HITCH]["dT"] < errors[sources.STATIC]["dT"][1])
+    scs, notes = sweep.plan(sweep.SweepConfig(speeds=(6.0,), radii=(1.0, 30.0), trailer_types=("53ft",), duration=14.0))
+    assert scs[0] is None and scs[1] is not None and len(notes) == 1
+    with pytest.raises(ValueError, match="maneuver"):
+        sweep.SweepConfig(maneuver="wheelie").validate()

@@ -1,0 +1,206 @@
+"""The paper's pose table (Table 2): every baseline and the four dCAP variants on a split.
+
+    python -m experiments.pose_table --data data/mini --out runs/experiments
+    python -m experiments.pose_table --data data/mini --out runs/experiments \\
+        --run runs/ablation_none --run runs/ablation_cca --run runs/ablation_cta --run runs/ablation_cca_cta \\
+        --normalized VGGT=vggt_val.npz --colmap
+
+Rows: Static Calibration (one shot per trailer type, straightest train frame), the paper's
+GNSS-IMU Kalman filter, the GNSS-IMU estimator with the hitch constraint, hitch kinematics from
+odometry with and without GNSS-bearing correction, COLMAP (``--colmap``, needs pycolmap) and any
+normalized-scale method given as a pose file (``--normalized NAME=FILE.npz``, format in
+:mod:`dcap_jax.baselines.sources`) after the appendix's per-frame scale alignment, then one row per
+``--run`` folder (default: the four ablation runs under runs/; a missing folder is skipped with a
+note). Columns ΔT, Δx, Δy, Δz (m), RRA (rad), plus the number of frames scored; a method that
+fails on some frames (COLMAP) is scored on the frames it reconstructed and the count says so.
+
+Writes to ``--out``: ``pose_table.md`` and ``pose_table.csv``, and ``predictions.npz`` (every
+method's per-frame ``T_front_rear`` and validity plus ground truth, articulation, maneuver,
+scene), which :mod:`experiments.scenario_tables` and :mod:`experiments.plots` read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import logging
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dcap_jax import metrics
+from dcap_jax.baselines import sources
+
+log = logging.getLogger("experiments.pose_table")
+
+DEFAULT_RUNS = ("runs/ablation_none", "runs/ablation_cca", "runs/ablation_cta", "runs/ablation_cca_cta")
+CSV_COLUMNS = ("method", "dT", "dx", "dy", "dz", "rra_rad", "rra_deg", "n")
+
+
+def dcap_predictions(run_dir: str, split: sources.Split, step: int | str = "best") -> tuple[str, np.ndarray]:
+    """A training run's predictions on ``split`` -> ``(row name, T_front_rear (N, 4, 4))`` in split order."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from dcap_jax import train as tr
+    from experiments.eval import variant_name
+
+    params, model_cfg, cfg, _ = tr.load_params(run_dir, step)
+    mesh = tr.make_mesh()
+    params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
+    source = tr.GrainSource(split.root, split.name, cfg.batch_size, model_cfg.image_size, train=False)
+    pred = tr.predict_source(params, model_cfg, source, mesh)
+    names = np.asarray(split.index.scene_names, dtype=object)[pred["scene_index"]]
+    at = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(names, pred["frame_index"]))}
+    order = [at.get((str(s), int(f))) for s, f in zip(split.scene_name, split.frame_index)]
+    if any(i is None for i in order):
+        raise ValueError(f"{run_dir}: predictions do not cover every frame of split {split.name!r}")
+    return variant_name(model_cfg), np.asarray(pred["T_pred"], np.float64)[np.asarray(order)]
+
+
+def collect(data: str, split: str = "val", runs: list[str] | None = None, normalized: dict[str, str] | None = None,
+            colmap: bool = False, colmap_window: int = 5) -> dict:
+    """Every method's predictions on ``split``.
+
+    Returns ``{"split": Split, "pred": {name: (N, 4, 4)}, "valid": {name: (N,) bool}, "notes": [str]}``.
+    """
+    val = sources.load_split(data, split)
+    train = sources.load_split(data, "train")
+    pred = sources.run_baselines(val, sources.static_per_trailer_type(train))
+    valid = {k: np.ones(len(val.rows), bool) for k in pred}
+    notes: list[str] = []
+    if colmap:
+        from dcap_jax.baselines import colmap as colmap_mod
+
+        result = colmap_mod.reconstruct_split(val, window=colmap_window)
+        T, ok = sources.align_normalized(result.poses, val)
+        pred["COLMAP"], valid["COLMAP"] = T, ok
+        notes.append(result.summary())
+    for name, path in (normalized or {}).items():
+        T, ok = sources.align_normalized(sources.load_normalized_poses(path), val)
+        pred[name], valid[name] = T, ok
+        notes.append(f"{name}: {int(ok.sum())} of {len(ok)} frames aligned from {path}")
+    for run in runs if runs is not None else DEFAULT_RUNS:
+        if not os.path.isdir(run):
+            notes.append(f"skipped {run}: run folder missing (train it with python -m experiments.train "
+                         f"--config {Path(run).name})")
+            continue
+        name, T = dcap_predictions(run, val)
+        if name in pred:
+            name = f"{name} [{run}]"
+        pred[name], valid[name] = T, np.ones(len(val.rows), bool)
+    return {"split": val, "pred": pred, "valid": valid, "notes": notes}
+
+
+def summaries(result: dict) -> dict[str, dict]:
+    """``{name: metrics.summarize(...)}`` with per-maneuver groups, invalid frames excluded."""
+    split = result["split"]
+    gt = split.T_front_rear
+    out = {}
+    for name, T in result["pred"].items():
+        ok = result["valid"][name]
+        # Invalid rows hold placeholders; score them against themselves so they cannot leak in.
+        errors = metrics.pose_errors(np.where(ok[:, None, None], T, gt), gt)
+        out[name] = metrics.summarize(errors, groups=split.maneuver, valid=ok)
+    return out
+
+
+def table_rows(summ: dict[str, dict]) -> dict[str, dict]:
+    """Rows for :func:`metrics.format_pose_table`; a method with no scored frame is left out."""
+    return {name: {k: v for k, v in s.items() if k != "groups"} for name, s in summ.items() if s["n"] > 0}
+
+
+def to_csv(rows: dict[str, dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(CSV_COLUMNS)
+    for name, s in rows.items():
+        w.writerow([name] + [s[k] for k in CSV_COLUMNS[1:]])
+    return buf.getvalue()
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def save_predictions(path: Path, result: dict) -> None:
+    """``predictions.npz``: ``methods`` (M,), ``T_pred`` (M, N, 4, 4), ``valid`` (M, N) and the split's
+    ``T_gt``, ``articulation``, ``maneuver``, ``scene``, ``frame_index``, ``dt`` (N,) and the mounts
+    ``T_tractor_front``, ``T_trailer_rear`` (N, 4, 4)."""
+    split = result["split"]
+    names = list(result["pred"])
+    dt = np.concatenate([np.full(len(s.rows), s.dt) for s in split.scenes])
+    # The rigid mounts turn any T_front_rear back into an articulation angle (plots.py).
+    mounts = {k: np.concatenate([np.broadcast_to(np.asarray(getattr(s.geometry, k), np.float64), (len(s.rows), 4, 4))
+                                 for s in split.scenes]) for k in ("T_tractor_front", "T_trailer_rear")}
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez_compressed(
+        tmp, methods=np.asarray(names, dtype=str), T_pred=np.stack([result["pred"][n] for n in names]),
+        valid=np.stack([result["valid"][n] for n in names]), T_gt=split.T_front_rear,
+        articulation=split.articulation, maneuver=split.maneuver.astype(str), scene=split.scene_name.astype(str),
+        frame_index=split.frame_index, dt=dt, **mounts,
+    )
+    os.replace(tmp, path)
+
+
+def write_outputs(out: str, result: dict) -> dict[str, Path]:
+    """Write the table (md, csv) and predictions.npz under ``out``; returns their paths."""
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = table_rows(summaries(result))
+    split = result["split"]
+    md = [f"Pose table, split '{split.name}' of {split.root} ({len(split.rows)} frames, "
+          f"{len(split.scenes)} scenes). ΔT, Δx, Δy, Δz in m (CAM_FRONT axes), RRA in rad.", "",
+          metrics.format_pose_table(rows), ""]
+    md += ["Frames scored: " + ", ".join(f"{n} {s['n']}" for n, s in rows.items()), ""]
+    md += [f"- {note}" for note in result["notes"]]
+    paths = {"md": out_dir / "pose_table.md", "csv": out_dir / "pose_table.csv", "npz": out_dir / "predictions.npz"}
+    _write(paths["md"], "\n".join(md) + "\n")
+    _write(paths["csv"], to_csv(rows))
+    save_predictions(paths["npz"], result)
+    return paths
+
+
+def _named_paths(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--normalized expects NAME=FILE.npz, got {item!r}")
+        if not os.path.isfile(path):
+            raise ValueError(f"--normalized {name}: file {path} does not exist")
+        out[name] = path
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="data/mini", help="exported benchmark root")
+    p.add_argument("--split", default="val", choices=("train", "val", "all"))
+    p.add_argument("--out", default="runs/experiments", help="output folder")
+    p.add_argument("--run", action="append", default=None, help="dCAP run folder (repeat); default: the four ablations")
+    p.add_argument("--normalized", action="append", default=[], help="NAME=FILE.npz normalized-scale poses (repeat)")
+    p.add_argument("--colmap", action="store_true", help="run COLMAP (pycolmap) on windows of the split")
+    p.add_argument("--colmap-window", type=int, default=5, help="frames per COLMAP window (x 6 cameras)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    if not os.path.isdir(args.data):
+        p.error(f"dataset {args.data} does not exist (python -m articulated_sim.dataset --preset mini --out {args.data})")
+    try:
+        normalized = _named_paths(args.normalized)
+    except ValueError as e:
+        p.error(str(e))
+    result = collect(args.data, args.split, args.run, normalized, args.colmap, args.colmap_window)
+    paths = write_outputs(args.out, result)
+    sys.stdout.write(paths["md"].read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,23 @@
+"""The quickstart notebook executes headless from a clean kernel, so it cannot rot."""
+
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOK = ROOT / "experiments" / "notebooks" / "quickstart.ipynb"
+
+
+def test_quickstart_runs_and_shows_its_outputs():
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    nbclient.NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.output_type == "error"]
+    images = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert len(images) >= 2, "the six views and the articulation plot must render"
+    tables = [o["data"]["text/markdown"] for o in outputs if "text/markdown" in o.get("data", {})]
+    assert any("Static Calibration" in t for t in tables), "the sweep table is missing"
+    assert any("dCAP" in t and "ΔT" in t for t in tables), "the calibrator's error table is missing"
