@@ -425,20 +425,49 @@ def frame_stats(root: str) -> dict:
             "towns": sorted(set(fi.town.tolist()))}
 
 
-def write_stats(root: str, out_dir: str | None = None) -> tuple[str, str]:
+def plan_stats(cfg: DatasetConfig, progress: bool = True) -> dict:
+    """:func:`frame_stats` of a configuration without rendering anything: the planned scenes are
+    simulated (physics only) and their exported clips counted. Shows what a full run would hold."""
+    cfg.validate()
+    sc, town_of, trailer_of, lengths = _plan(cfg)
+    maneuver, art = [], []
+    chunks = _rollout_chunks(cfg, trailer_of)
+    for tt, idx in tqdm(chunks, desc="rollouts", disable=not progress, dynamic_ncols=True):
+        padded = idx + [idx[-1]] * (cfg.rollout_chunk - len(idx))
+        batch = jax.tree.map(lambda x: x[np.asarray(padded)], sc)
+        keys = jnp.stack([_scene_keys(cfg.seed, i)["rollout"] for i in padded])
+        trajs = jax.device_get(rollout.rollout_batch(_model(tt, cfg.width, cfg.height), batch, keys))
+        for j, i in enumerate(idx):
+            start = _clip_start(_take(sc, i), lengths[i])
+            art.append(np.asarray(trajs.articulation[j, start : start + lengths[i]]))
+            maneuver.append(np.full(lengths[i], int(np.asarray(sc.maneuver)[i])))
+    m = np.concatenate(maneuver)
+    counts = {n: int(np.sum(m == k)) for k, n in enumerate(scenarios.MANEUVERS)}
+    turning = sum(v for k, v in counts.items() if k != "straight")
+    return {"frames": int(m.size), "scenes": cfg.scenes, "counts": counts, "turning": turning,
+            "straight": counts["straight"], "articulation_deg": np.degrees(np.concatenate(art)),
+            "towns": sorted(set(town_of))}
+
+
+def write_stats(root: str | None, out_dir: str | None = None, st: dict | None = None,
+                title: str | None = None) -> tuple[str, str]:
     """``stats.md`` (markdown table next to the paper's shares) and ``stats.png`` (like the paper's
-    distribution figure, plus a histogram of articulation angles). Returns both paths."""
+    distribution figure, plus a histogram of articulation angles) of the export at ``root`` (or of
+    precomputed stats ``st``, e.g. :func:`plan_stats`). Returns both paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out_dir = out_dir or root
+    if out_dir is None:
+        raise ValueError("write_stats needs a dataset root or an out_dir")
     os.makedirs(out_dir, exist_ok=True)
-    st = frame_stats(root)
+    st = st if st is not None else frame_stats(root)
+    title = title or os.path.basename(os.path.normpath(root))
     n, turning = st["frames"], st["turning"]
     lines = [
-        f"# Frame distribution of {os.path.basename(os.path.normpath(root))}", "",
+        f"# Frame distribution of {title}", "",
         f"{st['scenes']} scenes in {len(st['towns'])} towns, {n} annotated frames at 10 Hz.", "",
         "| maneuver | frames | share of all | share of turning | paper (share of turning) |",
         "|---|---:|---:|---:|---:|",
@@ -449,7 +478,9 @@ def write_stats(root: str, out_dir: str | None = None) -> tuple[str, str]:
         paper = (f"{100 * (1 - scenarios.TURNING_SHARE):.1f} % of all" if k == "straight"
                  else f"{100 * paper_turn.get(k, 0.0):.1f} %")
         lines.append(f"| {k} | {v} | {100 * v / max(n, 1):.1f} % | {of_turn} | {paper} |")
-    lines += [f"| **turning** | {turning} | {100 * turning / max(n, 1):.1f} % | | {100 * scenarios.TURNING_SHARE:.1f} % of all |", ""]
+    lines += [f"| **turning** | {turning} | {100 * turning / max(n, 1):.1f} % | | {100 * scenarios.TURNING_SHARE:.1f} % of all |", "",
+              "The paper's Turn Sequence share (19.0 %) is split between turn_sequence and multi_turn (its "
+              "low-articulation Multi-Turn scenario).", ""]
     art = np.abs(st["articulation_deg"])
     lines += [f"|articulation| (deg): median {np.median(art):.1f}, 95th percentile {np.percentile(art, 95):.1f}, "
               f"max {art.max():.1f}.", ""]
@@ -466,7 +497,8 @@ def write_stats(root: str, out_dir: str | None = None) -> tuple[str, str]:
     if turn:
         axes[1].pie(list(turn.values()), labels=list(turn), autopct="%1.1f%%", startangle=90)
     axes[1].set_title(f"Turning frames (n={turning})")
-    axes[2].hist(st["articulation_deg"], bins=np.arange(-90, 91, 5), color="#3d5a80")
+    lim = max(10.0, 5.0 * math.ceil(float(np.max(np.abs(st["articulation_deg"]), initial=0.0)) / 5.0))
+    axes[2].hist(st["articulation_deg"], bins=np.linspace(-lim, lim, 41), color="#3d5a80")
     axes[2].set_xlabel("articulation angle (deg)")
     axes[2].set_ylabel("frames")
     axes[2].set_title("Articulation")
@@ -502,10 +534,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if argv and argv[0] == "stats":
         p = argparse.ArgumentParser(prog="python -m articulated_sim.dataset stats")
-        p.add_argument("root")
+        p.add_argument("root", nargs="?", help="an exported dataset")
+        p.add_argument("--plan", choices=sorted(PRESETS), help="instead: simulate a preset's scenes (no rendering)")
         p.add_argument("--out", default=None, help="folder for stats.md / stats.png (default: the dataset root)")
         a = p.parse_args(argv[1:])
-        md, png = write_stats(a.root, a.out)
+        if (a.root is None) == (a.plan is None):
+            p.error("give a dataset root or --plan PRESET")
+        if a.plan:
+            md, png = write_stats(None, a.out or f"runs/stats_{a.plan}", st=plan_stats(PRESETS[a.plan]),
+                                  title=f"the '{a.plan}' preset (planned, physics only)")
+        else:
+            md, png = write_stats(a.root, a.out)
         sys.stdout.write(open(md).read() + f"\nwrote {md} and {png}\n")
         return 0
     p = argparse.ArgumentParser(prog="python -m articulated_sim.dataset", description=__doc__.split("\n")[0])
