@@ -112,7 +112,10 @@ class BenchmarkSource:
         i = int(i) % len(self)
         rows, valid = self.queue_rows(i)
         g = rows[-1]
-        images = np.stack([np.stack([self._load(p) for p in self._paths[r]]) for r in rows])
+        # Padded slots repeat the current frame: decode each distinct frame once.
+        uniq, inv = np.unique(rows, return_inverse=True)
+        decoded = [np.stack([self._load(p) for p in self._paths[r]]) for r in uniq]
+        images = np.stack([decoded[k] for k in inv.reshape(-1)])
         H, W = self.image_size
         h, w = self._stored[g, :, 0], self._stored[g, :, 1]
         # Pixel-corner convention (cx = W/2 for a centered camera): resizing scales K's rows exactly.
