@@ -12,7 +12,9 @@ presets stack and ``vmap`` in the dataset generator::
 Guarantees (checked by tests/articulated_sim/test_towns.py):
 
 * The reference path lies on the rightmost forward lane of a road of the town (the "path road");
-  the road is extended straight by ``TownConfig.extension`` beyond both ends of the path.
+  the road is extended straight by ``TownConfig.extension`` beyond both ends of the path. Lane
+  changes (S-curves between straights, :func:`lane_reference`) stay on a straight road: the path
+  crosses from its lane into the neighboring one (a second lane per direction is added if needed).
 * Nothing that stands up (buildings, poles, vegetation, median barriers) lies within
   ``TownConfig.clearance`` of the truck's swept area, estimated with the off-axle-hitch kinematic
   model along the path (the trailer cuts corners: its swept area is wider than the lane). Where the
@@ -419,6 +421,50 @@ def swept_points(path_xy: np.ndarray, truck: TruckFootprint = TruckFootprint(), 
                            body(axle, tr_dir, truck.trailer_front, truck.trailer_rear)])
 
 
+def lane_reference(path_xy: np.ndarray, max_len: float = 120.0, max_heading: float = math.radians(15.0),
+                   min_shift: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """The line of the path's start lane: the path with its lane-change S-curves straightened.
+
+    A lane change is a stretch (<= ``max_len`` m) between straight stretches where the heading
+    leaves its value by at most ``max_heading`` and returns to it, shifting the path sideways by
+    >= ``min_shift`` m. Over such
+    a stretch the line runs straight on; after it, the line runs parallel to the path, shifted
+    back. Returns ``(line (M, 2), lateral (M,))`` resampled every 1 m, ``lateral`` being the
+    path's offset to the left of the line (all zeros without lane changes).
+    """
+    p = _resample(np.asarray(path_xy, np.float64), 1.0)
+    t = _tangents(p)
+    psi = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+    normal = _left(t)
+    lateral = np.zeros(len(p))
+    tol = math.radians(0.3)
+    i, n = 0, len(p)
+    while i < n - 1:
+        if abs(psi[i + 1] - psi[i]) < 1e-5:
+            i += 1
+            continue
+        base, j, back = psi[i], i + 1, False
+        while j < n and j - i <= max_len and abs(psi[j] - base) <= max_heading:
+            if abs(psi[j] - base) < tol and j - i > 5:
+                back = True
+                break
+            j += 1
+        # Only between straight stretches (10 m of steady heading on both sides): a heading
+        # extremum inside a turn also leaves and regains a heading, but is no lane change.
+        steady = abs(psi[i] - psi[max(i - 10, 0)]) < tol and abs(psi[min(j + 10, n - 1)] - psi[min(j, n - 1)]) < tol
+        back = back and steady
+        nb = np.array([-math.sin(base), math.cos(base)])
+        shift = float((p[j] - p[i]) @ nb) if back else 0.0
+        if back and abs(shift) >= min_shift:
+            lateral[i:j] += (p[i:j] - p[i]) @ nb
+            normal[i:j] = nb
+            lateral[j:] += shift
+            i = j
+        else:
+            i += 1
+    return p - lateral[:, None] * normal, lateral
+
+
 # --------------------------------------------------------------------------------------------
 # Town assembly
 
@@ -516,16 +562,22 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
     rng = np.random.default_rng(_seed_of(key))
     b = _Builder()
 
-    center = _extend(path, config.extension)
+    # Lane changes are S-curves of the path on a straight road: the road follows the path with
+    # them straightened out, and the path crosses from its start lane into the neighboring one.
+    lane_line, lateral = lane_reference(path)
+    lw = pre.lane_width
+    span = int(round((lateral.max() - lateral.min()) / lw))
+    # The reference is the rightmost lane the path visits.
+    lane_line = _offset(lane_line, float(lateral.min())) if lateral.min() < -0.5 else lane_line
+    center = _extend(lane_line, config.extension)
     lo = center.min(0) - config.margin
     hi = center.max(0) + config.margin
     swept = swept_points(path, config.truck)
 
-    lw = pre.lane_width
     # Multi-lane roads cannot follow a tight turn: the inner lanes' offset curves would fold.
     min_radius = 1.0 / max(np.abs(_curvature(_resample(path, 1.0))).max(), 1e-6)
-    n_lanes = pre.lanes_per_direction
-    while n_lanes > 1 and 2 * n_lanes * lw > 0.8 * min_radius:
+    n_lanes = max(pre.lanes_per_direction, span + 1)
+    while n_lanes > span + 1 and 2 * n_lanes * lw > 0.8 * min_radius:
         n_lanes -= 1
     half_road = n_lanes * lw
     # The path runs on the rightmost forward lane: the road's center is n - 1/2 lanes to its left.
@@ -558,7 +610,8 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
     if pre.median_barrier:
         # Short barrier pieces, with a crossover gap wherever the trailer cuts across the median.
         barrier = _chain_rects(road_c, _breakpoints(road_c, tol=0.25, max_len=10.0), 0.3)
-        barrier = barrier[[not _points_in_rects(swept, r[None], inflate=config.clearance).any() for r in barrier]]
+        # Trucks pass barriers closely: only a 0.3 m margin here, not the full clearance.
+        barrier = barrier[[not _points_in_rects(swept, r[None], inflate=0.3).any() for r in barrier]]
         b.flat(barrier, _PATH_ROAD_TOP + 0.8, 0.8, (0.70, 0.70, 0.68), "road_divider", TEX_PLAIN, "road_divider")
     else:
         b.flat(_chain_rects(road_c, bp, 0.15), _PATH_ROAD_TOP + _MARK_THICK, 2 * _MARK_THICK, yellow,

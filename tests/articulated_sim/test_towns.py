@@ -6,7 +6,7 @@ import pytest
 
 from articulated_sim import towns
 from articulated_sim.types import SEG_ID
-from world_helpers import kinematic_trajectory, right_turn_path, uturn_path
+from world_helpers import kinematic_trajectory, lane_change_path, right_turn_path, uturn_path
 
 STANDING = (SEG_ID["building"], SEG_ID["pole"], SEG_ID["vegetation"])
 
@@ -157,6 +157,28 @@ def test_presets_differ_as_described(built):
     for town in built.values():
         seg = set(np.unique(np.asarray(town.geoms.seg)[: towns.num_geoms(town)]).tolist())
         assert {SEG_ID["ground"], SEG_ID["road"], SEG_ID["building"]} <= seg, town.name
+
+
+def test_lane_change_crosses_lanes_of_a_straight_road():
+    path = lane_change_path(shift=3.5)
+    line, lateral = towns.lane_reference(path)
+    np.testing.assert_allclose(line[:, 1], 0.0, atol=0.01)  # the S-curve is straightened out
+    assert abs(lateral[-1] - 3.5) < 0.05 and abs(lateral[0]) < 1e-9
+    # Turns are no lane changes: the reference is the path itself.
+    _, lat_turn = towns.lane_reference(uturn_path())
+    assert np.abs(lat_turn).max() < 1e-6
+    for name in ("Town01", "Town04"):  # one lane per direction grows a second one; the highway has two
+        town = towns.build_town(name, jax.random.key(0), path)
+        lanes = town.lanes
+        sel = np.asarray(lanes.valid & lanes.on_path & lanes.forward) & (np.asarray(lanes.kind) == towns.LANE_VEHICLE)
+        xy = np.asarray(lanes.lane_xy)[sel]
+        assert len(xy) >= 2
+        # The path starts on one forward lane and ends on another, both straight.
+        start = np.min([_dist_to_polyline(path[:1], poly)[0] for poly in xy])
+        end_d = [_dist_to_polyline(path[-1:], poly)[0] for poly in xy]
+        assert start < 0.1 and min(end_d) < 0.3
+        assert np.argmin(end_d) != np.argmin([_dist_to_polyline(path[:1], poly)[0] for poly in xy])
+        assert np.all(np.ptp(xy[..., 1], axis=1) < 0.01)
 
 
 @pytest.mark.parametrize(

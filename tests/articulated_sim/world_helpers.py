@@ -88,3 +88,10 @@ def kinematic_trajectory(path_xy: np.ndarray, speed: float = 5.0, frames: int = 
         T_world_cam=f32(eye6), T_tractor_cam=f32(eye6), T_front_rear=f32(np.broadcast_to(np.eye(4), (frames, 4, 4))),
         maneuver=jnp.zeros(frames, jnp.int32), jackknife=jnp.zeros(frames, bool),
     )
+
+
+def lane_change_path(shift: float = 3.5, length: float = 200.0, start: float = 50.0, span: float = 50.0) -> np.ndarray:
+    """Straight east with a smooth (cosine) lane change of ``shift`` m to the left. ``(P, 2)``."""
+    x = np.linspace(0.0, length, int(length) + 1)
+    u = np.clip((x - start) / span, 0.0, 1.0)
+    return np.stack([x, shift * 0.5 * (1 - np.cos(np.pi * u))], -1)
