@@ -5,7 +5,10 @@
         --source "dCAP (w/ CCA, w/ CTA)=runs/default/pred_val.npz" --source "GNSS-IMU KF=runs/kf_val.npz"
 
 Rows: Static Calibration (the straightest frame of the train split, held fixed), Tractor only
-(the trailer cameras dropped), every ``--source NAME=FILE.npz`` (``T_front_rear`` keyed by
+(the trailer cameras dropped), every method of ``--predictions runs/experiments/predictions.npz``
+(what ``experiments.pose_table`` writes: its baselines and dCAP runs on the same split; its own
+static row replaces ours; methods that failed on some frames are listed as left out), every
+``--source NAME=FILE.npz`` (``T_front_rear`` keyed by
 ``sample_token``, or ``scene`` + ``frame``: see ``dcap_jax.perception.export.load_source_file``;
 ``save_source_file`` writes them), ground truth perturbed by each ``--perturb DEG,M`` (an error of
 exactly DEG degrees and M meters on the rear camera), and GT (upper bound) last. Every source runs
@@ -76,12 +79,20 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower()
 
 
-def build_sources(view: export.DatasetView, args: argparse.Namespace) -> list[export.CalibrationSource]:
+def build_sources(view: export.DatasetView, args: argparse.Namespace) -> tuple[list[export.CalibrationSource], list[str]]:
     """All rows, validated (rigid, complete, inside the split) before anything is evaluated."""
-    sources = [static_source(view, args.calib_split), export.tractor_only_source(view)]
+    table, failed = export.load_prediction_table(view, args.predictions) if args.predictions else ([], [])
+    if failed:
+        log.warning("left out (failed on some frames, the paper's '-' rows): %s", failed)
+    static_rows = [s for s in table if s.name == "Static Calibration"] or [static_source(view, args.calib_split)]
+    sources = static_rows + [export.tractor_only_source(view)] + [s for s in table if s.name != "Static Calibration"]
     sources += [export.load_source_file(view, name, path) for name, path in args.source]
     sources += [export.perturbed_source(view, d, m, seed=args.seed) for d, m in args.perturb]
     sources.append(export.ground_truth_source(view))
+    return _unique(sources), failed
+
+
+def _unique(sources: list[export.CalibrationSource]) -> list[export.CalibrationSource]:
     names = [s.name for s in sources]
     if len(set(names)) != len(names):
         raise ValueError(f"source names must be unique, got {names}")
@@ -94,7 +105,7 @@ def run(args: argparse.Namespace) -> dict:
     cfg = detector.DetectorConfig(depth_noise=args.depth_noise, lifting=args.lifting, seed=args.seed)
     cfg.validate()
     view = export.load_view(args.data, args.split)
-    sources = build_sources(view, args)
+    sources, failed = build_sources(view, args)
     os.makedirs(args.out, exist_ok=True)
     nusc = NuScenes(view.version, args.data, verbose=False)
     obs = detector.observe(view, cfg)
@@ -118,6 +129,8 @@ def run(args: argparse.Namespace) -> dict:
     for g in groups:
         md.append(evaluate.format_table({k: v[g] for k, v in out.items()}, title=f"Scenario: {g} ({len(groups[g])} frames)"))
     md.append(f"Detector: {json.dumps(cfg.__dict__)}; classes: {evaluate.classes_present(view)}\n")
+    if failed:
+        md.append(f"Left out (no prediction on some frames): {', '.join(failed)}\n")
     text = "\n".join(md)
     for name, content in (("table.md", text), ("metrics.json", json.dumps(out, indent=1))):
         path = os.path.join(args.out, name)
@@ -135,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calib-split", dest="calib_split", default="train", help="where static calibration is measured")
     p.add_argument("--out", required=True)
     p.add_argument("--source", type=parse_source, action="append", default=[], help="NAME=FILE.npz, repeatable")
+    p.add_argument("--predictions", help="predictions.npz of experiments.pose_table: one row per method")
     p.add_argument("--perturb", type=parse_perturb, action="append", default=None, help="DEG,M, repeatable")
     p.add_argument("--lifting", choices=("depth", "ground"), default="depth")
     p.add_argument("--depth-noise", dest="depth_noise", type=float, default=detector.DetectorConfig.depth_noise)

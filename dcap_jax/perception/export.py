@@ -314,6 +314,35 @@ def load_source_file(view: DatasetView, name: str, path: str) -> CalibrationSour
     return source_from_predictions(view, name, dict(zip(keys, T)))
 
 
+def load_prediction_table(view: DatasetView, path: str) -> tuple[list[CalibrationSource], list[str]]:
+    """Every method of a multi-method file (``experiments.pose_table``'s ``predictions.npz``:
+    ``methods (M,)``, ``T_pred (M, N, 4, 4)``, ``valid (M, N)``, ``scene (N,)``, ``frame_index (N,)``).
+
+    Returns the sources and the names of the methods left out because they failed on some frames
+    (the paper's "-" rows, e.g. COLMAP without a valid initial pair).
+    """
+    if not os.path.isfile(path):
+        raise ValueError(f"prediction table {path} does not exist")
+    with np.load(path, allow_pickle=False) as z:
+        need = ("methods", "T_pred", "scene", "frame_index")
+        missing = [k for k in need if k not in z]
+        if missing:
+            raise ValueError(f"{path} lacks {missing} (keys: {sorted(z.files)})")
+        methods = [str(m) for m in z["methods"]]
+        T = np.asarray(z["T_pred"], np.float64)
+        valid = np.asarray(z["valid"], bool) if "valid" in z else np.ones(T.shape[:2], bool)
+        keys = [(str(s), int(f)) for s, f in zip(z["scene"], z["frame_index"])]
+    if T.shape[:2] != (len(methods), len(keys)) or valid.shape != T.shape[:2]:
+        raise ValueError(f"{path}: T_pred {T.shape} / valid {valid.shape} do not match {len(methods)} methods x {len(keys)} frames")
+    sources, failed = [], []
+    for m, name in enumerate(methods):
+        if not valid[m].all():
+            failed.append(name)
+            continue
+        sources.append(source_from_predictions(view, name, dict(zip(keys, T[m]))))
+    return sources, failed
+
+
 def save_source_file(path: str, view: DatasetView, T_front_rear: np.ndarray) -> None:
     """Write predictions in the format :func:`load_source_file` reads (keyed by sample token)."""
     T = np.asarray(T_front_rear, np.float64)

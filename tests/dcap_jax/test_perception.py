@@ -274,15 +274,26 @@ def test_detection_table_script_rows_and_bad_source(view, tmp_path):
 
     path = str(tmp_path / "mine.npz")
     export.save_source_file(path, view, view.T_front_rear)
+    # A pose_table predictions.npz: its static row replaces ours; a method with failed frames is left out.
+    T = np.stack([np.broadcast_to(view.T_front_rear[0], view.T_front_rear.shape), view.T_front_rear,
+                  view.T_front_rear])
+    valid = np.ones(T.shape[:2], bool)
+    valid[1, 3] = False
+    table = str(tmp_path / "predictions.npz")
+    np.savez(table, methods=np.array(["Static Calibration", "COLMAP", "dCAP"]), T_pred=T, valid=valid,
+             scene=view.scene_name.astype(str), frame_index=view.frame_index)
     out = str(tmp_path / "table")
     detection_table.main(["--data", view.root, "--split", "all", "--out", out, "--perturb", "5,0.5",
-                          "--source", f"mine={path}", "--depth-noise", "0"])
+                          "--source", f"mine={path}", "--predictions", table, "--depth-noise", "0"])
     with open(os.path.join(out, "metrics.json")) as f:
         m = json.load(f)
-    assert list(m) == ["Static Calibration", "Tractor only", "mine", "Perturbed GT (5 deg, 0.5 m)", "GT (upper bound)"]
+    assert list(m) == ["Static Calibration", "Tractor only", "dCAP", "mine", "Perturbed GT (5 deg, 0.5 m)",
+                       "GT (upper bound)"]
     assert m["mine"]["all"]["AP"] == pytest.approx(m["GT (upper bound)"]["all"]["AP"], abs=1e-9)
+    assert m["dCAP"]["all"]["AP"] == pytest.approx(m["GT (upper bound)"]["all"]["AP"], abs=1e-9)
     assert m["Perturbed GT (5 deg, 0.5 m)"]["all"]["AP"] < m["GT (upper bound)"]["all"]["AP"]
-    assert os.path.isfile(os.path.join(out, "table.md"))
+    with open(os.path.join(out, "table.md")) as f:
+        assert "Left out (no prediction on some frames): COLMAP" in f.read()
 
     bad = view.T_front_rear.copy()
     bad[:, :3, :3] *= 2.0
