@@ -25,9 +25,11 @@ in ``model_v.dims`` and per-sample geometry in ``model_v.mjx_model``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from articulated_sim import types
@@ -55,85 +57,100 @@ class RandomizeConfig:
             raise ValueError("mount noise standard deviations must be non-negative")
 
 
-def _mount_noise(key: jax.Array, n: int, pos_std: float, rot_std: float) -> jax.Array:
-    """(n, 4, 4) small rigid perturbations, applied on the camera side: T_v_cam @ dT."""
-    kp, kr = jax.random.split(key)
-    rot = jax.random.normal(kr, (n, 3)) * rot_std
-    return geometry.se3(geometry.quat_to_mat(geometry.axis_angle_to_quat(rot)), jax.random.normal(kp, (n, 3)) * pos_std)
+@functools.partial(jax.jit, static_argnames=("n_types",))
+def _draws(keys: jax.Array, n_types: int, payload_lo: float, payload_hi: float, pos_std: float, rot_std: float
+           ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per key: trailer type index (), payload (), and six mount perturbations (6, 4, 4).
+
+    The perturbation is applied on the camera side, ``T_vehicle_cam @ dT``. One compiled call,
+    so that randomizing a batch costs no eager op-by-op compilation.
+    """
+
+    def one(key):
+        kt, kl, kp, kr = jax.random.split(key, 4)
+        rot = jax.random.normal(kr, (6, 3)) * rot_std
+        dT = geometry.se3(geometry.quat_to_mat(geometry.axis_angle_to_quat(rot)), jax.random.normal(kp, (6, 3)) * pos_std)
+        return (jax.random.randint(kt, (), 0, n_types),
+                jax.random.uniform(kl, (), minval=payload_lo, maxval=payload_hi), dT)
+
+    return jax.vmap(one)(keys)
 
 
-def _cam_fields(rig: types.CameraRig, T_body_trailer: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """MJX ``cam_pos (6, 3)`` and ``cam_quat (6, 4)`` of a rig (MuJoCo camera = OpenCV @ diag(1,-1,-1))."""
-    cab = rig.T_tractor_cam[jnp.array(types.TRACTOR_CAMS)]
-    rear = T_body_trailer @ rig.T_trailer_cam[jnp.array(types.TRAILER_CAMS)]
-    T = jnp.concatenate([cab, rear])
-    R_mj = T[:, :3, :3] @ geometry.MJ_TO_CV
-    return T[:, :3, 3], geometry.mat_to_quat(R_mj)
-
-
-def _batch(x: jax.Array, axis: int | None, n: int) -> jax.Array:
-    """x with a leading batch axis of n (broadcast when it is shared)."""
-    return x if axis == 0 else jnp.broadcast_to(x, (n,) + jnp.shape(x))
+def _mj_quat(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 4) with MuJoCo's own conversion (host side)."""
+    flat = R.reshape(-1, 9).astype(np.float64)
+    q = np.zeros((flat.shape[0], 4))
+    for i in range(flat.shape[0]):
+        mujoco.mju_mat2Quat(q[i], flat[i])
+    return q.reshape(R.shape[:-2] + (4,))
 
 
 def domain_randomize(model: TruckModel, keys: jax.Array, rcfg: RandomizeConfig = RandomizeConfig()
                      ) -> tuple[TruckModel, TruckModel]:
     """Per-sample truck models for keys ``(N,)``: returns ``(model_v, in_axes)`` for ``jax.vmap``.
 
-    Leaves that vary carry a leading N and in_axes 0; the rest are shared (in_axes None).
+    Leaves that vary carry a leading N and in_axes 0; the rest are the input model's own leaves
+    (in_axes None), so :func:`rollout.rollout_randomized` reuses its compiled code across draws.
     """
     rcfg.validate()
     if keys.ndim != 1:
         raise ValueError(f"keys must be a 1-D batch of typed keys (N,), got shape {keys.shape}")
     n = keys.shape[0]
     variants = [make_model(dataclasses.replace(model.cfg, trailer_type=t)) for t in rcfg.trailer_types]
+    lo, hi = rcfg.payload_range
+    type_idx, payload, noise = jax.device_get(_draws(keys, len(variants), lo, hi, rcfg.mount_pos_std,
+                                                     float(np.radians(rcfg.mount_rot_std_deg))))
     leaves, treedef = jax.tree.flatten(model)
     variant_leaves = [jax.tree.leaves(v) for v in variants]
-    sub = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
-    type_idx = jax.vmap(lambda k: jax.random.randint(k, (), 0, len(variants)))(sub[:, 0])
 
     # Fields that differ between trailer types are gathered from the type's own compiled model.
     new_leaves, axes = [], []
-    for i in range(len(leaves)):
+    for i, leaf in enumerate(leaves):
         stack = np.stack([np.asarray(vl[i]) for vl in variant_leaves])
-        if all(np.array_equal(np.asarray(leaves[i]), other) for other in stack):
-            new_leaves.append(leaves[i])  # the input's own leaf: its identity keys the compile cache
+        if all(np.array_equal(np.asarray(leaf), other) for other in stack):
+            new_leaves.append(leaf)  # the input's own leaf: its identity keys the compile cache
             axes.append(None)
         else:
-            new_leaves.append(jnp.asarray(stack)[type_idx])
+            new_leaves.append(stack[type_idx])
             axes.append(0)
     model_v = jax.tree.unflatten(treedef, new_leaves)
     in_axes = jax.tree.unflatten(treedef, axes)
     m, ax, ix = model_v.mjx_model, in_axes.mjx_model, model.index
 
-    lo, hi = rcfg.payload_range
-    payload = jax.vmap(lambda k: jax.random.uniform(k, (), minval=lo, maxval=hi))(sub[:, 1])
-    new_mass = jnp.asarray([TRAILER_TYPES[t].empty_mass for t in rcfg.trailer_types])[type_idx] + payload
-    mass0 = _batch(m.body_mass, ax.body_mass, n)
-    ratio = new_mass / mass0[:, ix.trailer_body]
-    body_mass = mass0.at[:, ix.trailer_body].set(new_mass)
-    body_inertia = _batch(m.body_inertia, ax.body_inertia, n).at[:, ix.trailer_body].multiply(ratio[:, None])
+    def batch(x, axis):
+        x = np.asarray(x)
+        return x.copy() if axis == 0 else np.broadcast_to(x, (n,) + x.shape).copy()
+
+    new_mass = np.array([TRAILER_TYPES[t].empty_mass for t in rcfg.trailer_types])[type_idx] + payload
+    body_mass = batch(m.body_mass, ax.body_mass)
+    body_inertia = batch(m.body_inertia, ax.body_inertia)
+    body_inertia[:, ix.trailer_body] *= (new_mass / body_mass[:, ix.trailer_body])[:, None]
+    body_mass[:, ix.trailer_body] = new_mass
 
     rig, rax = model_v.rig, in_axes.rig
-    noise = jax.vmap(lambda k: _mount_noise(k, 6, rcfg.mount_pos_std, np.radians(rcfg.mount_rot_std_deg)))(sub[:, 2])
-    cab = jnp.zeros((6, 1, 1), bool).at[jnp.array(types.TRACTOR_CAMS)].set(True)
-    T_tc = _batch(rig.T_tractor_cam, rax.T_tractor_cam, n)
-    T_rc = _batch(rig.T_trailer_cam, rax.T_trailer_cam, n)
-    rig_v = rig.replace(
-        T_tractor_cam=jnp.where(cab, T_tc @ noise, T_tc),
-        T_trailer_cam=jnp.where(cab, T_rc, T_rc @ noise),
-    )
-    L2 = _batch(model_v.dims.kingpin_to_axle, in_axes.dims.kingpin_to_axle, n)
-    h5 = model_v.dims.fifth_wheel_height
-    T_body_trailer = jax.vmap(lambda l: geometry.se3(jnp.eye(3), jnp.stack([-l, 0.0, -h5])))(L2)
-    cam_pos, cam_quat = jax.vmap(_cam_fields, in_axes=(types.CameraRig(K=None, T_tractor_cam=0, T_trailer_cam=0,
-                                                                        width=rig.width, height=rig.height), 0))(
-        rig_v, T_body_trailer)
+    cab, rear = list(types.TRACTOR_CAMS), list(types.TRAILER_CAMS)
+    T_tc = batch(rig.T_tractor_cam, rax.T_tractor_cam)
+    T_rc = batch(rig.T_trailer_cam, rax.T_trailer_cam)
+    T_tc[:, cab] = T_tc[:, cab] @ noise[:, cab]
+    T_rc[:, rear] = T_rc[:, rear] @ noise[:, rear]
+    # MJX cameras: cab cameras live in the tractor body (= tractor frame); the rear ones in the
+    # trailer body, whose frame sits at the kingpin, L2 ahead of and h5 above the trailer frame.
+    L2 = batch(model_v.dims.kingpin_to_axle, in_axes.dims.kingpin_to_axle)
+    T_cam = np.concatenate([T_tc[:, cab], T_rc[:, rear]], axis=1)
+    cam_pos = T_cam[..., :3, 3].copy()
+    cam_pos[:, 3:, 0] -= L2[:, None]
+    cam_pos[:, 3:, 2] -= float(model_v.dims.fifth_wheel_height)
+    cam_quat = _mj_quat(T_cam[..., :3, :3] @ np.diag([1.0, -1.0, -1.0]))
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     model_v = model_v.replace(
-        mjx_model=m.replace(body_mass=body_mass, body_inertia=body_inertia, cam_pos=cam_pos, cam_quat=cam_quat),
-        rig=rig_v,
-        dims=model_v.dims.replace(trailer_mass=new_mass),
+        mjx_model=m.replace(body_mass=f32(body_mass), body_inertia=f32(body_inertia), cam_pos=f32(cam_pos),
+                            cam_quat=f32(cam_quat)),
+        rig=rig.replace(T_tractor_cam=f32(T_tc), T_trailer_cam=f32(T_rc)),
+        dims=model_v.dims.replace(trailer_mass=f32(new_mass)),
     )
+    model_v = jax.tree.map(lambda x, a: x if a is None else jnp.asarray(x), model_v, in_axes,
+                           is_leaf=lambda x: x is None)
     in_axes = in_axes.replace(
         mjx_model=ax.replace(body_mass=0, body_inertia=0, cam_pos=0, cam_quat=0),
         rig=rax.replace(T_tractor_cam=0, T_trailer_cam=0),

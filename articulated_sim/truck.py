@@ -37,7 +37,6 @@ from flax import struct
 from mujoco import mjx
 
 from articulated_sim import sensors, types
-from dcap_jax import geometry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,7 +224,8 @@ def _tire(name: str, x: float, y: float, z: float, radius: float, half_width: fl
 def _camera(name: str, T_body_cam: np.ndarray) -> str:
     # MuJoCo cameras look along -z with +y up: R_mj = R_cv @ MJ_TO_CV.
     R_mj = T_body_cam[:3, :3] @ np.diag([1.0, -1.0, -1.0])
-    q = np.asarray(geometry.mat_to_quat(jnp.asarray(R_mj)))
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, R_mj.reshape(-1))  # host-side, no jit compile while building the XML
     p = T_body_cam[:3, 3]
     return (f'<camera name="{name}" mode="fixed" pos="{p[0]:.4f} {p[1]:.4f} {p[2]:.4f}" '
             f'quat="{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}"/>')
@@ -474,10 +474,10 @@ def truck_geoms(model: TruckModel, qpos: jax.Array) -> types.Geoms:
     m = model.mjx_model
     d = mjx.make_data(m).replace(qpos=qpos)
     d = mjx.kinematics(m, d)
-    ids = jnp.array(model.index.truck_geoms)
+    ids = np.array(model.index.truck_geoms)  # numpy: geom_type is a static numpy field
     n = len(model.index.truck_geoms)
     return types.Geoms(
-        type=m.geom_type[ids].astype(jnp.int32),
+        type=jnp.asarray(m.geom_type[ids], jnp.int32),
         size=m.geom_size[ids],
         pos=d.geom_xpos[ids],
         mat=d.geom_xmat[ids].reshape(n, 3, 3),
@@ -486,3 +486,19 @@ def truck_geoms(model: TruckModel, qpos: jax.Array) -> types.Geoms:
         instance=jnp.full((n,), -1, jnp.int32),
         texture=jnp.zeros((n,), jnp.int32),
     )
+
+
+_GEOMS_COMPILED: dict[int, tuple[TruckModel, object]] = {}
+
+
+def truck_geoms_batch(model: TruckModel, qpos: jax.Array) -> types.Geoms:
+    """:func:`truck_geoms` over a trajectory, ``qpos (T, nq)`` -> Geoms with leading T.
+
+    Compiled once per model with the model as a constant (MJX kinematics is much slower with
+    traced model arrays, and op-by-op vmap recompiles its pieces on every new shape).
+    """
+    hit = _GEOMS_COMPILED.get(id(model))
+    if hit is None or hit[0] is not model:
+        hit = (model, jax.jit(jax.vmap(functools.partial(truck_geoms, model))))
+        _GEOMS_COMPILED[id(model)] = hit
+    return hit[1](qpos)

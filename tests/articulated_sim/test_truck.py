@@ -147,9 +147,9 @@ def test_rear_rig_transforms(model):
 
 
 def test_truck_geoms_follow_qpos(model):
-    q = jnp.zeros(model.mj_model.nq).at[model.index.hitch[0]].set(0.5)
-    g0 = truck.truck_geoms(model, jnp.zeros(model.mj_model.nq))
-    g1 = truck.truck_geoms(model, q)
+    q = jnp.zeros((2, model.mj_model.nq)).at[1, model.index.hitch[0]].set(0.5)
+    both = truck.truck_geoms_batch(model, q)
+    g0, g1 = jax.tree.map(lambda x: x[0], both), jax.tree.map(lambda x: x[1], both)
     n = len(model.index.truck_geoms)
     assert g0.pos.shape == (n, 3) and g0.mat.shape == (n, 3, 3)
     seg = np.asarray(g0.seg)
