@@ -627,7 +627,6 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
             b.flat(_chain_rects(line, bp, 0.08), _PATH_ROAD_TOP + _MARK_THICK, 2 * _MARK_THICK, white,
                    "lane_marking", TEX_PLAIN, "lane_divider")
 
-    K = config.lane_points
     for k in range(n_lanes):
         fwd = _offset(road_c, -(n_lanes - 0.5 - k) * lw)
         b.lane(fwd, lw, LANE_VEHICLE, True, True)
