@@ -257,6 +257,8 @@ def _type_groups(gtype) -> tuple[tuple[int, tuple[int, ...]], ...] | None:
         t = np.asarray(gtype)
     except jax.errors.TracerArrayConversionError:
         return None
+    if t.size == 0:
+        return ()
     t2 = t.reshape(-1, t.shape[-1])
     if not np.all(t2 == t2[:1]):
         return None

@@ -20,9 +20,11 @@ import os
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 from PIL import Image, ImageDraw
 
+from articulated_sim import agents, render, rollout, scenarios, sensors, towns, truck
 from articulated_sim.types import CAMERA_NAMES, SEG_CLASSES, SEG_ID, Geoms
 
 logger = logging.getLogger(__name__)
@@ -226,10 +228,6 @@ class MontageConfig:
 
 def _scene_frames(cfg: MontageConfig):
     """Roll out the maneuver; returns (traj, rig, accel, dynamic geoms (T, G)) of the scene."""
-    import jax
-
-    from articulated_sim import agents, render, rollout, scenarios, towns, truck
-
     key = jax.random.key(cfg.seed)
     k_roll, k_town, k_agents = jax.random.split(key, 3)
     model = truck.make_model(truck.TruckConfig())
@@ -250,23 +248,22 @@ def _scene_frames(cfg: MontageConfig):
     return traj, model.rig, accel, render.concat_geoms(*parts)
 
 
+def _take(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+
 def make_montage(cfg: MontageConfig) -> dict[str, Path]:
     """Render the scenario of ``cfg`` and write the PNG montages and the GIF under ``cfg.out``."""
-    import jax
-
-    from articulated_sim import render, sensors
-
     out = Path(cfg.out)
     traj, rig, accel, dyn = _scene_frames(cfg)
     T = int(traj.time.shape[0])
     frame = int(np.argmax(np.abs(np.asarray(traj.articulation))))
     beta = math.degrees(float(traj.articulation[frame]))
     rcfg = render.RenderConfig(shadows=cfg.shadows)
-    at = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
 
     K = sensors.with_resolution(rig, cfg.width, cfg.height).K
     logger.info("rendering frame %d (articulation %.1f deg) at %dx%d", frame, beta, cfg.width, cfg.height)
-    views = render.render(at(dyn, frame), traj.T_world_cam[frame], K, cfg.width, cfg.height, accel=accel, config=rcfg)
+    views = render.render(_take(dyn, frame), traj.T_world_cam[frame], K, cfg.width, cfg.height, accel=accel, config=rcfg)
     title = f"{cfg.maneuver} in {cfg.town}, t = {float(traj.time[frame]):.1f} s, articulation {beta:+.1f} deg"
     paths = {
         "montage": save_png(out / "montage.png", montage(np.asarray(views["rgb"]), title=title)),
@@ -277,7 +274,7 @@ def make_montage(cfg: MontageConfig) -> dict[str, Path]:
     frames = np.unique(np.linspace(0, T - 1, cfg.gif_frames).round().astype(int))
     Kg = sensors.with_resolution(rig, cfg.gif_width, cfg.gif_height).K
     logger.info("rendering %d GIF frames at %dx%d", len(frames), cfg.gif_width, cfg.gif_height)
-    gif = render.render(at(dyn, frames), traj.T_world_cam[frames], Kg, cfg.gif_width, cfg.gif_height,
+    gif = render.render(_take(dyn, frames), traj.T_world_cam[frames], Kg, cfg.gif_width, cfg.gif_height,
                         accel=accel, config=dataclasses.replace(rcfg, shadows=False))
     rgb = np.asarray(gif["rgb"])
     pics = [

@@ -265,8 +265,11 @@ def test_accelerated_town_matches_plain_render_and_mjx():
     K = jnp.broadcast_to(geo.intrinsics_from_fov(Wt, Ht, np.radians(100.0)), (3, 3, 3))
     plain = {k: np.asarray(v) for k, v in R.render(town, T, K, Wt, Ht).items()}
     fast = {k: np.asarray(v) for k, v in R.render(None, T, K, Wt, Ht, accel=accel).items()}
+    no_dynamic = jax.tree.map(lambda a: a[:0], town)  # an empty dynamic list is allowed with an accel
+    fast_empty = {k: np.asarray(v) for k, v in R.render(no_dynamic, T, K, Wt, Ht, accel=accel).items()}
     for k in plain:
         np.testing.assert_array_equal(fast[k], plain[k])
+        np.testing.assert_array_equal(fast_empty[k], plain[k])
     assert len(np.unique(plain["seg"])) >= 5
 
     m = mujoco.MjModel.from_xml_string(viz.geoms_to_mjcf(town))
