@@ -4,19 +4,22 @@ Run:
     make train
     # or: python -m experiments.train --config default
 
-The encoder is the random, untrained VGGT-shaped stub (no pretrained weights exist for it), so
-it is trained together with the decoder here (``frozen_encoder=False``); the paper freezes its
-pretrained VGGT, as gpu_full.py does. The pose head starts at the static calibration
-(``static_pose_prior``). Larger learning rate and fewer epochs than the paper's 1e-4 / 24 epochs
-fit the CPU budget.
+The encoder is the VGGT-shaped stub with random weights (no pretrained weights exist for it).
+It stays frozen, as in the paper: trained together with the decoder on the mini split's six
+training scenes it overfit their towns (validation ΔT 5.86 m vs 5.65 m for static calibration in
+a 6-epoch trial), frozen it acts as a fixed random projection and dCAP generalizes better. The
+pose head starts at the static calibration (``static_pose_prior``). A 10x larger learning rate
+(cosine-decayed) and 12 instead of 24 epochs fit the CPU budget.
 
-Expected: about 10 minutes on 2 CPU cores (dataset generation included), then a table like
+Expected: dataset generation (minutes, once) plus about 3 minutes of training and evaluation on 2
+CPU cores, then (measured on the mini split, 40 validation frames: a U-turn and a straight scene)
 
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
-    | Static Calibration | ... |
-    | dCAP (w/ CCA, w/ CTA) | ... |
+    | Static Calibration | 5.647 | 5.245 | 0.302 | 2.056 | 0.378 |
+    | dCAP (w/ CCA, w/ CTA) | 5.347 | 4.921 | 0.310 | 2.057 | 0.371 |
 
-with dCAP below static calibration on ΔT and RRA.
+The margin is thin because the mini split's validation U-turn reaches 47 degrees of articulation
+while its training scenes (straight, single turn, long curve) stay within 35.
 """
 
 from dcap_jax.train import DataConfig, OptimConfig, TrainConfig
@@ -26,11 +29,11 @@ def get_config() -> TrainConfig:
     return TrainConfig(
         name="default",
         model_preset="tiny",
-        model={"frozen_encoder": False},
+        model={"frozen_encoder": True},
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=20, end_lr_fraction=0.05),
         data=DataConfig(root="data/mini", generate_preset="mini"),
         batch_size=4,
-        num_epochs=6,
+        num_epochs=12,
         log_every=10,
         keep_last=2,
     )
