@@ -78,7 +78,7 @@ def _timed(fn, repeats):
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     compile_s = time.perf_counter() - t0
-    t = common.time_fn(fn, warmup=0, repeats=repeats)
+    t = common.time_fn(fn, warmup=1, repeats=repeats)
     return compile_s, t["median"]
 
 
