@@ -10,6 +10,9 @@ Writes into the results folder:
   method implies over time next to the truth, on the split's scene with the most frames of that
   maneuver (skipped with a log line when the split has none);
 * ``error_distributions.png``: per-frame ΔT and RRA of every method (box plots, log scale).
+
+A method with no scored frame (e.g. COLMAP when no window reconstructs) is left out of the figures;
+the pose table's notes say why.
 """
 
 from __future__ import annotations
@@ -40,6 +43,11 @@ def implied_articulation(T_front_rear: np.ndarray, T_tractor_front: np.ndarray, 
     return -np.arctan2(R[:, 1, 0], R[:, 0, 0])
 
 
+def _scored(pred: dict) -> dict:
+    """Per-frame errors of the methods that scored at least one frame (COLMAP may score none)."""
+    return {k: v for k, v in per_method_errors(pred).items() if v[1].any()}
+
+
 def _save(fig, path: Path) -> Path:
     tmp = path.with_name(f".{path.stem}.tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -49,7 +57,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def plot_error_vs_articulation(pred: dict, out: Path) -> Path:
-    errs = per_method_errors(pred)
+    errs = _scored(pred)
     art = np.degrees(np.abs(pred["articulation"]))
     edges = np.arange(0.0, max(art.max(), BIN_DEG) + BIN_DEG, BIN_DEG)
     centers = 0.5 * (edges[1:] + edges[:-1])
@@ -80,6 +88,8 @@ def plot_articulation_series(pred: dict, maneuver: str, out: Path) -> Path | Non
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     ax.plot(t, np.degrees(pred["articulation"][sel]), color="black", lw=2.5, label="truth")
     for name, T, ok in zip(pred["methods"], pred["T_pred"], pred["valid"]):
+        if not ok[sel].any():
+            continue
         beta = implied_articulation(T[sel], pred["T_tractor_front"][sel], pred["T_trailer_rear"][sel])
         ax.plot(t, np.where(ok[sel], np.degrees(beta), np.nan), lw=1.2, label=str(name))
     ax.set_xlabel("time (s)")
@@ -92,7 +102,7 @@ def plot_articulation_series(pred: dict, maneuver: str, out: Path) -> Path | Non
 
 
 def plot_error_distributions(pred: dict, out: Path) -> Path:
-    errs = per_method_errors(pred)
+    errs = _scored(pred)
     names = list(errs)
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 2.0))
     for ax, key, label in ((axes[0], "dT", "ΔT (m)"), (axes[1], "rra_rad", "RRA (deg)")):

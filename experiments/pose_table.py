@@ -152,11 +152,16 @@ def write_outputs(out: str, result: dict) -> dict[str, Path]:
     """Write the table (md, csv) and predictions.npz under ``out``; returns their paths."""
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = table_rows(summaries(result))
+    summ = summaries(result)
+    rows = table_rows(summ)
     split = result["split"]
+    # As in the paper's table: a method that reconstructed no frame keeps its row, with dashes.
+    failed = [f"| {name}† | - | - | - | - | - |" for name, s in summ.items() if s["n"] == 0]
     md = [f"Pose table, split '{split.name}' of {split.root} ({len(split.rows)} frames, "
           f"{len(split.scenes)} scenes). ΔT, Δx, Δy, Δz in m (CAM_FRONT axes), RRA in rad.", "",
-          metrics.format_pose_table(rows), ""]
+          "\n".join([metrics.format_pose_table(rows)] + failed), ""]
+    if failed:
+        md += ["† no frame reconstructed (see the notes below).", ""]
     md += ["Frames scored: " + ", ".join(f"{n} {s['n']}" for n, s in rows.items()), ""]
     md += [f"- {note}" for note in result["notes"]]
     paths = {"md": out_dir / "pose_table.md", "csv": out_dir / "pose_table.csv", "npz": out_dir / "predictions.npz"}

@@ -41,7 +41,7 @@ class ColmapConfig:
     num_threads: int = 2
     max_num_features: int = 4096
     min_num_matches: int = 15  # COLMAP's default for a usable image pair
-    max_runtime_seconds: float = 60.0  # per window
+    max_runtime_seconds: int = 60  # per window
 
     def validate(self) -> None:
         if self.window < 1:
