@@ -33,6 +33,8 @@ def model():
 @pytest.fixture(scope="module")
 def batch(model):
     scs = [scenarios.make_scenario(name, duration=DURATION, **PARAMS[name]) for name in scenarios.MANEUVERS]
+    # A U-turn at the steering limit: beyond the jackknife threshold.
+    scs.append(scenarios.make_scenario("u_turn", speed=3.0, radius=6.5, duration=DURATION))
     sc = scenarios.stack_scenarios(scs)
     keys = jax.random.split(jax.random.key(0), len(scs))
     traj = jax.device_get(rollout.rollout_batch(model, sc, keys))
@@ -49,7 +51,7 @@ def test_all_finite_and_rigid(batch):
         assert bool(np.all(geometry.is_rigid(getattr(traj, name)))), name
     assert bool(np.all(geometry.is_rigid(traj.T_world_cam)))
     assert np.isfinite(traj.qpos).all()
-    assert traj.qpos.shape == (8, int(DURATION * 10), 13)
+    assert traj.qpos.shape == (9, int(DURATION * 10), 13)
 
 
 def test_trailer_follows_offaxle_kinematics(batch, model):
@@ -58,7 +60,8 @@ def test_trailer_follows_offaxle_kinematics(batch, model):
     beta = jax.vmap(rollout.offaxle_articulation, in_axes=(0, 0, 0, None, None))(
         traj.tractor_velocity[:, :, 0], traj.tractor_angular_velocity[:, :, 2], traj.articulation[:, 0],
         model.dims.kingpin_to_axle, model.dims.hitch_offset)
-    err = np.degrees(np.abs(np.asarray(beta) - traj.articulation)).max(axis=1)
+    # The kinematic model knows no yaw stop: compare the eight maneuvers, not the jackknife.
+    err = np.degrees(np.abs(np.asarray(beta) - traj.articulation)).max(axis=1)[:8]
     assert np.all(err < 1.0), dict(zip(scenarios.MANEUVERS, err.round(3)))
     # The comparison is not vacuous: the turning maneuvers articulate far beyond the tolerance.
     peak = np.degrees(np.abs(traj.articulation)).max(axis=1)
@@ -108,13 +111,17 @@ def test_ground_truth_fields_consistent(batch, model):
     rear_motion = np.abs(traj.T_tractor_cam[:, :, 3] - traj.T_tractor_cam[:, :1, 3]).max()
     assert rear_motion > 1.0
     np.testing.assert_allclose(traj.time[0], np.arange(traj.time.shape[1]) / 10.0, atol=1e-5)
-    np.testing.assert_array_equal(traj.maneuver, np.broadcast_to(np.arange(8)[:, None], traj.maneuver.shape))
+    np.testing.assert_array_equal(traj.maneuver, np.broadcast_to(np.asarray(sc.maneuver)[:, None], traj.maneuver.shape))
     np.testing.assert_array_equal(traj.jackknife, np.abs(traj.articulation) > np.radians(model.cfg.jackknife_deg))
+    # Only the U-turn at full lock jackknifes; the hitch's yaw stop holds the trailer there.
+    assert traj.jackknife[-1].any() and not traj.jackknife[:-1].any()
+    assert np.degrees(np.abs(traj.articulation)).max() < model.cfg.hitch_yaw_range_deg + 0.5
     # Tractor-frame velocity: forward speed as scheduled, no sideslip of the driven rear axle.
     np.testing.assert_allclose(traj.tractor_velocity[..., 0], sc.frame_v, atol=0.02)
     assert np.abs(traj.tractor_velocity[..., 1]).max() < 0.05
     yaw = np.unwrap(np.asarray(geometry.yaw_of(jnp.asarray(traj.T_world_trailer[..., :3, :3]))), axis=1)
-    np.testing.assert_allclose(np.gradient(yaw, 0.1, axis=1)[:, 5:-5], traj.trailer_angular_velocity[:, 5:-5, 2],
+    # (Not across the yaw stop of the jackknifing U-turn, where the rate jumps within a frame.)
+    np.testing.assert_allclose(np.gradient(yaw, 0.1, axis=1)[:-1, 5:-5], traj.trailer_angular_velocity[:-1, 5:-5, 2],
                                atol=0.01)
     # hitch yaw is the negative articulation (trailer relative to tractor).
     np.testing.assert_allclose(traj.hitch_rpy[..., 2], -traj.articulation, atol=1e-3)
