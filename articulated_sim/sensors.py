@@ -86,12 +86,14 @@ def camera_mounts(cfg: "TruckConfig") -> tuple[np.ndarray, np.ndarray]:
     """
     c = cfg.camera
     x_front = cfg.cab_front - 0.1
+    # Side cameras sit on mirror arms 15 cm proud of the cab walls: a camera on (or inside) a
+    # cab face would see that face fill half its image.
     half_cab = 0.5 * cfg.cab_width
     cab = [
         mount_pose([x_front, 0.0, c.cab_height], 0.0, math.radians(c.cab_pitch_deg)),
-        mount_pose([x_front - 0.1, half_cab - 0.05, c.cab_height - 0.05], math.radians(c.side_yaw_deg),
+        mount_pose([x_front - 0.1, half_cab + 0.15, c.cab_height - 0.05], math.radians(c.side_yaw_deg),
                    math.radians(c.cab_pitch_deg)),
-        mount_pose([x_front - 0.1, -half_cab + 0.05, c.cab_height - 0.05], -math.radians(c.side_yaw_deg),
+        mount_pose([x_front - 0.1, -half_cab - 0.15, c.cab_height - 0.05], -math.radians(c.side_yaw_deg),
                    math.radians(c.cab_pitch_deg)),
     ]
     # The rear face of the box, behind the trailer axle; side cameras stand slightly proud of the
