@@ -13,7 +13,9 @@ static row replaces ours; methods that failed on some frames are listed as left 
 ``save_source_file`` writes them), ground truth perturbed by each ``--perturb DEG,M`` (an error of
 exactly DEG degrees and M meters on the rear camera), and GT (upper bound) last. Every source runs
 through the same simulated camera detector (``dcap_jax.perception.detector``) and the devkit's
-DetectionEval; ``--bevformer`` also writes, per source, the nuScenes-format copy with the
+DetectionEval (``--gt-filter visibility``, the default, keeps the GT boxes some camera saw instead
+of the devkit's "lidar or radar points > 0" rule, which on a truck drops what only the trailer
+cameras see because the trailer shadows the cab-roof LiDAR); ``--bevformer`` also writes, per source, the nuScenes-format copy with the
 source's extrinsics and BEVFormer's ``nuscenes_infos_temporal_val.pkl`` under ``<out>/sources/``.
 
 Writes ``<out>/table.md`` (Table 2, then one table per scenario), ``<out>/metrics.json`` and the
@@ -102,7 +104,8 @@ def _unique(sources: list[export.CalibrationSource]) -> list[export.CalibrationS
 def run(args: argparse.Namespace) -> dict:
     from nuscenes.nuscenes import NuScenes
 
-    cfg = detector.DetectorConfig(depth_noise=args.depth_noise, lifting=args.lifting, seed=args.seed)
+    cfg = detector.DetectorConfig(depth_noise=args.depth_noise, lifting=args.lifting, seed=args.seed,
+                                  min_visibility=args.min_visibility)
     cfg.validate()
     view = export.load_view(args.data, args.split)
     sources, failed = build_sources(view, args)
@@ -115,7 +118,8 @@ def run(args: argparse.Namespace) -> dict:
     for src in sources:
         t0 = time.time()
         results = detector.lift(view, obs, src, cfg)
-        out[src.name] = evaluate.evaluate(nusc, view, results, os.path.join(args.out, "eval", _slug(src.name)), groups)
+        out[src.name] = evaluate.evaluate(nusc, view, results, os.path.join(args.out, "eval", _slug(src.name)), groups,
+                                          gt_filter=args.gt_filter, min_visibility=args.min_visibility)
         log.info("%s: mAP %.4f NDS %.4f (%.0f s)", src.name, out[src.name]["all"]["AP"], out[src.name]["all"]["NDS"],
                  time.time() - t0)
         if args.bevformer:
@@ -128,7 +132,8 @@ def run(args: argparse.Namespace) -> dict:
                                 title=f"Table 2: 3D detection, {args.data} split {args.split} ({len(view)} frames)")]
     for g in groups:
         md.append(evaluate.format_table({k: v[g] for k, v in out.items()}, title=f"Scenario: {g} ({len(groups[g])} frames)"))
-    md.append(f"Detector: {json.dumps(cfg.__dict__)}; classes: {evaluate.classes_present(view)}\n")
+    classes = evaluate.classes_present(view, args.gt_filter, args.min_visibility)
+    md.append(f"Detector: {json.dumps(cfg.__dict__)}; GT filter: {args.gt_filter}; classes: {classes}\n")
     if failed:
         md.append(f"Left out (no prediction on some frames): {', '.join(failed)}\n")
     text = "\n".join(md)
@@ -153,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lifting", choices=("depth", "ground"), default="depth")
     p.add_argument("--depth-noise", dest="depth_noise", type=float, default=detector.DetectorConfig.depth_noise)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gt-filter", dest="gt_filter", choices=("points", "visibility"), default="visibility",
+                   help="drop GT no camera saw (default) or, the devkit's rule, GT without lidar+radar points "
+                        "(the cab-roof LiDAR is shadowed by the trailer: that rule removes what only trailer cameras see)")
+    p.add_argument("--min-visibility", dest="min_visibility", type=int, default=2, help="visibility level 1..4")
     p.add_argument("--bevformer", action="store_true", help="also write nuScenes copies and BEVFormer infos per source")
     args = p.parse_args(argv)
     if args.perturb is None:

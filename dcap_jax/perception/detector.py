@@ -3,7 +3,8 @@
 It separates what a camera sees from what the calibration makes of it, as a BEV detector does:
 
 1. **Observation** (:func:`observe`, calibration-independent, computed once): a perfect 2D
-   detector in every camera. An annotated object counts as seen by camera ``c`` when its center
+   detector in every camera. An annotated object at least ``min_visibility`` visible (the
+   exporter's level from the rendered instance images, union over cameras) counts as seen by camera ``c`` when its center
    lies in front of the camera (``min_depth < z < max_range``) and projects inside the image under
    the camera's TRUE calibration (that is what the sensor really saw). For each sighting the
    detector reports, in that camera's own frame: the object's class, the center ray (pixel) and a
@@ -77,6 +78,7 @@ class DetectorConfig:
     score_depth: float = 30.0
     nms_radius: float = 2.0
     lifting: str = "depth"  # "depth" or "ground"
+    min_visibility: int = 2  # annotation visibility level (1..4; 2 = over 40 % of the box in some image)
     seed: int = 0
 
     def validate(self) -> None:
@@ -84,6 +86,8 @@ class DetectorConfig:
             raise ValueError(f"lifting must be 'depth' or 'ground', got {self.lifting!r}")
         if not 0 < self.min_depth < self.max_range:
             raise ValueError(f"need 0 < min_depth < max_range, got {self.min_depth}, {self.max_range}")
+        if not 1 <= self.min_visibility <= 4:
+            raise ValueError(f"min_visibility must be a visibility level 1..4, got {self.min_visibility}")
         if self.depth_noise < 0 or self.score_depth <= 0 or self.nms_radius < 0:
             raise ValueError("depth_noise and nms_radius must be >= 0 and score_depth > 0")
 
@@ -134,7 +138,8 @@ def _annotations(view: DatasetView) -> dict[str, list[dict]]:
         last = ann_by[a["next"]] if a["next"] else a
         dt = ts[last["sample_token"]] - ts[first["sample_token"]]
         v = (np.asarray(last["translation"]) - np.asarray(first["translation"])) / dt if dt > 0 else np.zeros(3)
-        out[a["sample_token"]].append({"token": a["token"], "name": name, "T": Ta, "v": v, "height": float(a["size"][2])})
+        out[a["sample_token"]].append({"token": a["token"], "name": name, "T": Ta, "v": v, "height": float(a["size"][2]),
+                                       "visibility": int(a["visibility_token"])})
     return out
 
 
@@ -146,6 +151,8 @@ def observe(view: DatasetView, cfg: DetectorConfig = DetectorConfig()) -> Observ
     rows, cams, names, p_cam, foot, R_cb, v_cam, score, moving = ([] for _ in range(9))
     for i, tok in enumerate(view.sample_token):
         for a in anns[tok]:
+            if a["visibility"] < cfg.min_visibility:
+                continue
             for c in range(6):
                 Tc = T_cam_global[i, c]
                 p = Tc[:3, :3] @ a["T"][:3, 3] + Tc[:3, 3]

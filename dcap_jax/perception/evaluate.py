@@ -33,14 +33,16 @@ _TP = {"ATE": "trans_err", "ASE": "scale_err", "AOE": "orient_err", "AVE": "vel_
 META = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
 
 
-def classes_present(view: DatasetView) -> list[str]:
-    """Detection classes with at least one annotation with lidar or radar points in the view's samples."""
+def classes_present(view: DatasetView, gt_filter: str = "points", min_visibility: int = 2) -> list[str]:
+    """Detection classes with at least one annotation kept by ``gt_filter`` (see :func:`evaluate`)."""
     t = view.tables
     cat = {c["token"]: c["name"] for c in t["category"]}
     inst = {i["token"]: cat[i["category_token"]] for i in t["instance"]}
     samples = set(view.sample_token.tolist())
     found = {CATEGORY_TO_DETECTION.get(inst[a["instance_token"]]) for a in t["sample_annotation"]
-             if a["sample_token"] in samples and a["num_lidar_pts"] + a["num_radar_pts"] > 0}
+             if a["sample_token"] in samples and (
+                 a["num_lidar_pts"] + a["num_radar_pts"] > 0 if gt_filter == "points"
+                 else int(a["visibility_token"]) >= min_visibility)}
     return [c for c in DETECTION_NAMES if c in found]
 
 
@@ -108,10 +110,33 @@ def _subset(boxes, tokens):
     return out
 
 
+def _observable_by_camera(nusc, gt, min_visibility: int) -> None:
+    """Replace each GT box's lidar+radar point count by 1/0 for camera visibility >= ``min_visibility``.
+
+    The devkit then drops the boxes no camera saw instead of those no LiDAR point hit: on a truck
+    the cab-roof LiDAR is shadowed by the trailer, so the points rule removes exactly the objects
+    only the trailer cameras see. Boxes follow ``sample["anns"]`` order (the devkit's loader).
+    """
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    for tok in gt.sample_tokens:
+        anns = [nusc.get("sample_annotation", a) for a in nusc.get("sample", tok)["anns"]]
+        anns = [a for a in anns if category_to_detection_name(a["category_name"]) is not None]
+        boxes = gt.boxes[tok]
+        if len(anns) != len(boxes) or any(tuple(a["translation"]) != tuple(b.translation) for a, b in zip(anns, boxes)):
+            raise ValueError(f"sample {tok}: GT boxes do not follow the annotation order the devkit uses")
+        for a, b in zip(anns, boxes):
+            b.num_pts = int(int(a["visibility_token"]) >= min_visibility)
+
+
 def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir: str,
-             groups: Mapping[str, Sequence[str]] | None = None, classes: Sequence[str] | None = None) -> dict[str, dict]:
+             groups: Mapping[str, Sequence[str]] | None = None, classes: Sequence[str] | None = None,
+             gt_filter: str = "points", min_visibility: int = 2) -> dict[str, dict]:
     """Devkit metrics of ``results`` over the view's samples, and over each group of sample tokens.
 
+    ``gt_filter="points"`` is the devkit's protocol (GT with zero lidar+radar points dropped);
+    ``"visibility"`` drops instead the GT seen by no camera (visibility level below
+    ``min_visibility``, 2 = more than 40 % of the box), see :func:`_observable_by_camera`.
     ``nusc`` is a devkit ``NuScenes`` of the dataset the view was read from. Returns
     ``{"all": summary, group: summary, ...}`` where a summary has the :data:`TABLE_COLUMNS` plus
     ``per_class_ap``; the devkit's full ``metrics_summary.json`` of "all" goes to ``out_dir``.
@@ -122,13 +147,15 @@ def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir
     from nuscenes.eval.detection.data_classes import DetectionBox
     from nuscenes.eval.detection.evaluate import DetectionEval
 
+    if gt_filter not in ("points", "visibility"):
+        raise ValueError(f"gt_filter must be 'points' or 'visibility', got {gt_filter!r}")
     check_results(view, results)
     tokens = [str(t) for t in view.sample_token]
     for name, toks in (groups or {}).items():
         outside = set(toks) - set(tokens)
         if outside:
             raise ValueError(f"group {name!r} names {len(outside)} samples outside the view, e.g. {sorted(outside)[:3]}")
-    classes = list(classes) if classes is not None else classes_present(view)
+    classes = list(classes) if classes is not None else classes_present(view, gt_filter, min_visibility)
     if not classes:
         raise ValueError("no detection class has annotated objects with lidar points in this split: nothing to evaluate")
     cfg = detection_config(classes)
@@ -140,6 +167,8 @@ def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir
     ev.pred_boxes, ev.meta = load_prediction_of_sample_tokens(path, cfg.max_boxes_per_sample, DetectionBox,
                                                               sample_tokens=tokens, verbose=False)
     ev.gt_boxes = load_gt_of_sample_tokens(nusc, tokens, DetectionBox, verbose=False)
+    if gt_filter == "visibility":
+        _observable_by_camera(nusc, ev.gt_boxes, min_visibility)
     if any(ev.pred_boxes.boxes[t] for t in tokens):  # the devkit's filter cannot type an empty box list
         ev.pred_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, ev.pred_boxes), cfg.class_range, verbose=False)
     ev.gt_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, ev.gt_boxes), cfg.class_range, verbose=False)

@@ -133,9 +133,6 @@ class DatasetView:
         """Ground-truth CAM_BACK in CAM_FRONT. ``(N, 4, 4)``."""
         return inverse(self.T_ego_cam[:, FRONT]) @ self.T_ego_cam[:, REAR]
 
-    def row_of(self) -> dict[str, int]:
-        return {str(t): i for i, t in enumerate(self.sample_token)}
-
 
 def split_scenes(root: str, version: str, split: str) -> list[str]:
     """Scene names of ``split``: a splits.json key, an alias in SPLIT_ALIASES, or ``"all"``."""

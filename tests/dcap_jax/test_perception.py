@@ -212,6 +212,8 @@ def test_ground_lifting_with_true_calibration_lands_on_the_object(view):
 
 def test_bad_results_are_rejected_before_the_devkit(view, nusc, tmp_path):
     res = {str(t): [] for t in view.sample_token}
+    with pytest.raises(ValueError, match="gt_filter"):
+        evaluate.evaluate(nusc, view, res, str(tmp_path), gt_filter="lidar")
     with pytest.raises(ValueError, match="outside the evaluated split"):
         evaluate.check_results(view, {**res, "f" * 32: []})
     with pytest.raises(ValueError, match="miss 1 samples"):
