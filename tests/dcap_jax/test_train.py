@@ -15,10 +15,11 @@ from dcap_jax import checkpoint
 from dcap_jax import train as tr
 
 IMAGE = (16, 32)
-# One model/optimizer spec for every test: they then share one compiled step.
+# One model/optimizer spec for every test: they then share one compiled step. One refinement
+# iteration keeps the compile short; the loop does not depend on the model's depth.
 CFG = tr.TrainConfig(
     name="test",
-    model={"image_size": list(IMAGE)},
+    model={"image_size": list(IMAGE), "iterations": 1},
     optim=tr.OptimConfig(learning_rate=3e-3),
     batch_size=4,
     num_epochs=2,
