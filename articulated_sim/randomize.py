@@ -157,3 +157,8 @@ def domain_randomize(model: TruckModel, keys: jax.Array, rcfg: RandomizeConfig =
         dims=in_axes.dims.replace(trailer_mass=0),
     )
     return model_v, in_axes
+
+
+def take(model_v: TruckModel, in_axes: TruckModel, i: int) -> TruckModel:
+    """The i-th truck of a randomized batch as a plain (unbatched) TruckModel."""
+    return jax.tree.map(lambda x, a: x if a is None else x[i], model_v, in_axes, is_leaf=lambda x: x is None)

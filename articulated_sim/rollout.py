@@ -18,6 +18,10 @@ position and velocity with the reference. The armature keeps the hitch reaction 
 the base, and the overwrite then only corrects a tiny drift instead of jerking the velocity.
 Everything below the base (suspension, hitch, trailer axle, wheels) is free MJX dynamics.
 
+Jitting ``rollout`` yourself: close over the model (``jax.jit(functools.partial(rollout, model))``)
+instead of passing it as a jit argument; MJX is ~40x slower when the model's index arrays are
+traced. ``rollout_jit`` / ``rollout_batch`` / ``rollout_randomized`` do this for you.
+
 A rollout first runs ``settle_s`` seconds at the initial speed on a straight lead-in behind the
 path start, so frame 0 is already in dynamic equilibrium (springs sagged, wheels spinning).
 The key draws a random road profile (sum of sinusoids in arclength) whose spring forces shake
@@ -228,6 +232,8 @@ def _compiled(model: TruckModel, batched: tuple[bool, ...], vmapped: bool, settl
 def rollout_jit(model: TruckModel, scenario: Scenario, key: jax.Array, settle_s: float = SETTLE_S
                 ) -> types.Trajectory:
     """``rollout`` compiled for one scenario (the model is a compile-time constant)."""
+    if scenario.frame_s.ndim != 1:
+        raise ValueError(f"rollout_jit takes one scenario; got frame_s {scenario.frame_s.shape} (use rollout_batch)")
     batched = (False,) * len(jax.tree.leaves(model))
     return _compiled(model, batched, False, settle_s)([], scenario, key)
 

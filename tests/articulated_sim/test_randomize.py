@@ -58,6 +58,15 @@ def test_fields_consistent_per_sample(model):
                                atol=1e-5)
 
 
+def test_take_one_truck(model):
+    model_v, in_axes = randomize.domain_randomize(model, jax.random.split(jax.random.key(5), 3))
+    one = randomize.take(model_v, in_axes, 2)
+    assert one.mjx_model.body_pos.shape == model.mjx_model.body_pos.shape
+    np.testing.assert_array_equal(one.mjx_model.body_pos, model_v.mjx_model.body_pos[2])
+    np.testing.assert_array_equal(one.rig.T_trailer_cam, model_v.rig.T_trailer_cam[2])
+    assert one.mjx_model.geom_type is model.mjx_model.geom_type
+
+
 def test_bad_input(model):
     with pytest.raises(ValueError, match="keys"):
         randomize.domain_randomize(model, jax.random.split(jax.random.key(0), 4).reshape(2, 2))
