@@ -26,15 +26,22 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Protocol
 
+import grain
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from absl import flags
 from flax import struct
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
 
+from dcap_jax import data, losses, metrics
 from dcap_jax import geometry as geo
 from dcap_jax.checkpoint import CONFIG_FILE, RunCheckpointer, write_json_atomic
+from dcap_jax.models import dcap
 
 log = logging.getLogger(__name__)
 
@@ -191,8 +198,6 @@ def with_pose_prior(cfg: TrainConfig, T_front_rear: np.ndarray) -> TrainConfig:
 
 def resolve_model_config(cfg: TrainConfig):
     """The model's ``DCAPConfig``: preset plus overrides."""
-    from dcap_jax.models import dcap
-
     return dcap.get_config(cfg.model_preset, **cfg.model)
 
 
@@ -227,8 +232,6 @@ class TrainState:
 
 
 def build_model(model_cfg):
-    from dcap_jax.models import dcap
-
     return dcap.DCAP(model_cfg)
 
 
@@ -252,8 +255,6 @@ def learning_rate_schedule(optim: OptimConfig, total_steps: int) -> optax.Schedu
 
 def trainable_tree(params: Any, spec: StepSpec) -> Any:
     """Pytree of bools like ``params``: True where the optimizer updates the leaf."""
-    from dcap_jax.models import dcap
-
     return dcap.trainable_mask(params, spec.model)
 
 
@@ -277,8 +278,6 @@ def _model_inputs(batch: dict) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 
 def _pose_loss(pose_enc: jax.Array, T_target: jax.Array, loss_cfg: LossConfig):
-    from dcap_jax import losses
-
     return losses.pose_loss(pose_enc, T_target, w_trans=loss_cfg.w_trans, w_rot=loss_cfg.w_rot)
 
 
@@ -342,7 +341,7 @@ def train_step(state: TrainState, batch: dict, key: jax.Array) -> tuple[TrainSta
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     errors = pose_batch_errors(geo.encoding_to_pose(pose_enc[:, -1]), T_target)
-    metrics = {
+    logs = {
         "loss": loss,
         "grad_norm": optax.tree.norm(jax.tree.map(lambda g, m: g if m else jnp.zeros_like(g), grads, mask)),
         "lr": learning_rate_schedule(spec.optim, spec.total_steps)(state.step),
@@ -350,7 +349,7 @@ def train_step(state: TrainState, batch: dict, key: jax.Array) -> tuple[TrainSta
         "rra_rad": jnp.mean(errors["rra_rad"]),
         **{k: v for k, v in aux.items() if jnp.ndim(v) == 0},
     }
-    return state.replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
+    return state.replace(params=params, opt_state=opt_state, step=state.step + 1), logs
 
 
 def predict_step(params: Any, batch: dict, model_cfg: Any) -> jax.Array:
@@ -486,10 +485,6 @@ class GrainSource:
         shard_count: int = 1,
         worker_count: int = 0,
     ):
-        import grain
-
-        from dcap_jax import data
-
         if batch_size % shard_count:
             raise ValueError(f"batch_size {batch_size} is not divisible by the {shard_count} processes")
         local = batch_size // shard_count
@@ -516,9 +511,6 @@ class GrainSource:
         begin = epoch * self._steps if self._train else 0
         it = self._ds[begin + start : begin + self._steps].to_iter_dataset()
         if self._workers:
-            import grain
-            from absl import flags
-
             # Grain's workers read absl flags, which nothing parses outside an absl app.
             if not flags.FLAGS.is_parsed():
                 flags.FLAGS.mark_as_parsed()
@@ -554,7 +546,6 @@ def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh,
     devices split each batch); batches whose size is not a multiple of the device count are
     padded and the padding dropped.
     """
-    from jax.experimental import multihost_utils
 
     n_dev = mesh.devices.size
     out: dict[str, list] = {}
@@ -579,8 +570,6 @@ def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh,
 
 def pose_summary(T_pred: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
     """Mean ``dT``, ``dx``, ``dy``, ``dz`` (m), ``rra_rad``, ``rra_deg`` and ``n`` over frames."""
-    from dcap_jax import metrics
-
     return metrics.summarize(metrics.pose_errors(T_pred, T_gt))
 
 
@@ -659,8 +648,6 @@ def train(
     replicated = NamedSharding(mesh, PartitionSpec())
     first = next(iter(train_source.epoch(0)))
     example = {k: np.asarray(first[k][:1]) for k in BATCH_KEYS}
-    from dcap_jax.models import dcap
-
     dcap.validate_inputs(model_cfg, *_model_inputs(example))
     abstract = jax.eval_shape(functools.partial(create_train_state, spec, seed=cfg.seed), example)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), abstract)
@@ -673,9 +660,6 @@ def train(
         state, resumed_from = restored
         log.info("resuming %s from step %d", run_dir, resumed_from)
     step = int(jax.device_get(state.step))
-
-    from tensorboardX import SummaryWriter
-    from tqdm import tqdm
 
     is_main = jax.process_index() == 0
     writer = SummaryWriter(str(run_dir / TB_DIR), purge_step=step if resumed_from is not None else None) if is_main else None
@@ -753,8 +737,6 @@ def load_params(run_dir: str | os.PathLike, step: int | str = "best") -> tuple[A
     Returns:
       ``(params, model_cfg, train_cfg, step)``; params live on the default device.
     """
-    from dcap_jax.models import dcap
-
     ckpt = RunCheckpointer(run_dir, read_only=True, async_save=False)
     try:
         steps = ckpt.all_steps()
