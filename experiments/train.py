@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg.validate()
     tr.initialize_distributed(cfg)
     ensure_dataset(cfg.data)
+    t_data = time.perf_counter() - t0
     if cfg.static_pose_prior and "pose_prior" not in cfg.model:
         cfg = tr.with_pose_prior(cfg, static.static_calibration_from_export(cfg.data.root, cfg.data.train_split))
     run_dir = args.run_dir or os.path.join("runs", cfg.name)
@@ -78,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     report = evaluate_run(run_dir, step="latest", split=cfg.data.val_split)
     print(f"\n{cfg.name}: step {report['step']}, split '{report['split']}' ({report['num_frames']} frames); "
-          f"data + training {t_train / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min\n")
+          f"dataset {t_data / 60:.1f} min, training {(t_train - t_data) / 60:.1f} min, "
+          f"total {(time.perf_counter() - t0) / 60:.1f} min\n")
     print(report["table"])
     print(f"\n(per maneuver in {run_dir}/eval_{report['split']}_{report['step']}.md)")
     return 0
