@@ -130,10 +130,12 @@ def run(args: argparse.Namespace) -> dict:
 
     md = [evaluate.format_table({k: v["all"] for k, v in out.items()},
                                 title=f"Table 2: 3D detection, {args.data} split {args.split} ({len(view)} frames)")]
+    gt_row = out[export.ground_truth_source(view).name]
     for g in groups:
-        md.append(evaluate.format_table({k: v[g] for k, v in out.items()}, title=f"Scenario: {g} ({len(groups[g])} frames)"))
-    classes = evaluate.classes_present(view, args.gt_filter, args.min_visibility)
-    md.append(f"Detector: {json.dumps(cfg.__dict__)}; GT filter: {args.gt_filter}; classes: {classes}\n")
+        cls = gt_row[g]["classes"] if gt_row[g] else "none (no GT left after range/visibility filters)"
+        md.append(evaluate.format_table({k: v[g] for k, v in out.items()},
+                                        title=f"Scenario: {g} ({len(groups[g])} frames; classes {cls})"))
+    md.append(f"Detector: {json.dumps(cfg.__dict__)}; GT filter: {args.gt_filter}; classes: {gt_row['all']['classes']}\n")
     if failed:
         md.append(f"Left out (no prediction on some frames): {', '.join(failed)}\n")
     text = "\n".join(md)

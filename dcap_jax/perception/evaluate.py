@@ -13,16 +13,14 @@ restricting the devkit's loaded boxes to the group's samples.
 from __future__ import annotations
 
 import json
-import logging
 import os
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from dcap_jax.perception.detector import CATEGORY_TO_DETECTION, DETECTION_NAMES
+from dcap_jax.perception.detector import DETECTION_NAMES
 from dcap_jax.perception.export import DatasetView
 
-log = logging.getLogger(__name__)
 
 TABLE_COLUMNS: tuple[str, ...] = (
     "AP", "NDS", "ATE", "ASE", "AOE", "AVE", "AAE", "AP@0.5m", "AP@1.0m", "AP@2.0m", "AP@4.0m",
@@ -31,19 +29,6 @@ TABLE_COLUMNS: tuple[str, ...] = (
 UPPER_BOUND = "GT (upper bound)"
 _TP = {"ATE": "trans_err", "ASE": "scale_err", "AOE": "orient_err", "AVE": "vel_err", "AAE": "attr_err"}
 META = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
-
-
-def classes_present(view: DatasetView, gt_filter: str = "points", min_visibility: int = 2) -> list[str]:
-    """Detection classes with at least one annotation kept by ``gt_filter`` (see :func:`evaluate`)."""
-    t = view.tables
-    cat = {c["token"]: c["name"] for c in t["category"]}
-    inst = {i["token"]: cat[i["category_token"]] for i in t["instance"]}
-    samples = set(view.sample_token.tolist())
-    found = {CATEGORY_TO_DETECTION.get(inst[a["instance_token"]]) for a in t["sample_annotation"]
-             if a["sample_token"] in samples and (
-                 a["num_lidar_pts"] + a["num_radar_pts"] > 0 if gt_filter == "points"
-                 else int(a["visibility_token"]) >= min_visibility)}
-    return [c for c in DETECTION_NAMES if c in found]
 
 
 def check_results(view: DatasetView, results: Mapping[str, list[dict]]) -> None:
@@ -137,9 +122,11 @@ def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir
     ``gt_filter="points"`` is the devkit's protocol (GT with zero lidar+radar points dropped);
     ``"visibility"`` drops instead the GT seen by no camera (visibility level below
     ``min_visibility``, 2 = more than 40 % of the box), see :func:`_observable_by_camera`.
-    ``nusc`` is a devkit ``NuScenes`` of the dataset the view was read from. Returns
-    ``{"all": summary, group: summary, ...}`` where a summary has the :data:`TABLE_COLUMNS` plus
-    ``per_class_ap``; the devkit's full ``metrics_summary.json`` of "all" goes to ``out_dir``.
+    ``classes=None`` evaluates, in each set of samples, the classes that have GT left after the
+    devkit's filters. ``nusc`` is a devkit ``NuScenes`` of the dataset the view was read from.
+    Returns ``{"all": summary, group: summary or None (no GT left), ...}`` where a summary has the
+    :data:`TABLE_COLUMNS`, ``per_class_ap`` and ``classes``; the devkit's full
+    ``metrics_summary.json`` of "all" goes to ``out_dir``.
     """
     from nuscenes.eval.common.loaders import (
         add_center_dist, filter_eval_boxes, load_gt_of_sample_tokens, load_prediction_of_sample_tokens,
@@ -155,10 +142,7 @@ def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir
         outside = set(toks) - set(tokens)
         if outside:
             raise ValueError(f"group {name!r} names {len(outside)} samples outside the view, e.g. {sorted(outside)[:3]}")
-    classes = list(classes) if classes is not None else classes_present(view, gt_filter, min_visibility)
-    if not classes:
-        raise ValueError("no detection class has annotated objects with lidar points in this split: nothing to evaluate")
-    cfg = detection_config(classes)
+    cfg = detection_config(list(classes) if classes is not None else list(DETECTION_NAMES))
     os.makedirs(out_dir, exist_ok=True)
     path = write_results(os.path.join(out_dir, "results.json"), results)
     # DetectionEval's own custom-split path, with the sample list of the view instead of a split name.
@@ -174,13 +158,24 @@ def evaluate(nusc, view: DatasetView, results: Mapping[str, list[dict]], out_dir
     ev.gt_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, ev.gt_boxes), cfg.class_range, verbose=False)
     ev.sample_tokens = ev.gt_boxes.sample_tokens
     all_pred, all_gt = ev.pred_boxes, ev.gt_boxes
-    metrics, _ = ev.evaluate()
-    with open(os.path.join(out_dir, "metrics_summary.json"), "w") as f:
-        json.dump(metrics.serialize(), f, indent=1)
-    out = {"all": _summary(metrics)}
-    for name, toks in (groups or {}).items():
+    fixed = None if classes is None else list(classes)
+    out: dict[str, dict | None] = {}
+    for name, toks in {"all": tokens, **(groups or {})}.items():
         ev.pred_boxes, ev.gt_boxes, ev.sample_tokens = _subset(all_pred, toks), _subset(all_gt, toks), list(toks)
-        out[name] = _summary(ev.evaluate()[0])
+        # Classes present = classes with GT left after the devkit's filters in THIS set of samples
+        # (the devkit scores a class without GT AP 0, which says nothing about calibration).
+        present = {b.detection_name for t in toks for b in ev.gt_boxes[t]}
+        ev.cfg.class_names = fixed or [c for c in DETECTION_NAMES if c in present]
+        if not ev.cfg.class_names:
+            if name == "all":
+                raise ValueError("no GT box survives the devkit's filters (range, points/visibility): nothing to evaluate")
+            out[name] = None  # e.g. every object of the scenario beyond the class ranges
+            continue
+        metrics = ev.evaluate()[0]
+        if name == "all":
+            with open(os.path.join(out_dir, "metrics_summary.json"), "w") as f:
+                json.dump(metrics.serialize(), f, indent=1)
+        out[name] = _summary(metrics) | {"classes": list(ev.cfg.class_names)}
     return out
 
 
@@ -202,14 +197,18 @@ def table_row(summary: Mapping[str, float]) -> list[float]:
     return [float(summary[c]) for c in TABLE_COLUMNS]
 
 
-def format_table(rows: Mapping[str, Mapping[str, float]], title: str = "", upper_bound: str = UPPER_BOUND) -> str:
-    """Markdown table in the paper's Table 2 layout, rows in the given order, the upper bound last."""
+def format_table(rows: Mapping[str, Mapping[str, float] | None], title: str = "", upper_bound: str = UPPER_BOUND) -> str:
+    """Markdown table in the paper's Table 2 layout, rows in the given order, the upper bound last
+    (a ``None`` row, nothing to evaluate, prints as "-")."""
     names = sorted(rows, key=lambda n: n == upper_bound)
     lines = ([f"### {title}", ""] if title else []) + [
         "| Method | " + " | ".join(TABLE_COLUMNS) + " |",
         "|---" * (len(TABLE_COLUMNS) + 1) + "|",
     ]
     for n in names:
+        if rows[n] is None:
+            lines.append(f"| {n} | " + " | ".join("-" for _ in TABLE_COLUMNS) + " |")
+            continue
         vals = table_row(rows[n])
         cells = [f"{v:.4f}" if c.startswith("AP@") else f"{v:.3f}" for c, v in zip(TABLE_COLUMNS, vals)]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")

@@ -258,9 +258,10 @@ def test_our_evaluation_equals_the_devkits_own_split_path(view, nusc, tmp_path, 
     res = detector.lift(val, obs, export.perturbed_source(val, 2.0, 0.2))
     ours = evaluate.evaluate(nusc, val, res, str(tmp_path / "ours"))["all"]
     path = evaluate.write_results(str(tmp_path / "r.json"), res)
-    ev = DetectionEval(nusc, evaluate.detection_config(evaluate.classes_present(val)), path,
+    ev = DetectionEval(nusc, evaluate.detection_config(ours["classes"]), path,
                        eval_set=export.SPLIT_ALIASES["val"], output_dir=str(tmp_path / "dev"), verbose=False)
     m = ev.evaluate()[0].serialize()
+    assert ours["classes"] and set(ours["classes"]) <= {"car", "truck", "pedestrian"}
     assert ours["AP"] == pytest.approx(m["mean_ap"], abs=1e-12) and ours["NDS"] == pytest.approx(m["nd_score"], abs=1e-12)
 
 
