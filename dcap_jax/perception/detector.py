@@ -23,8 +23,11 @@ It separates what a camera sees from what the calibration makes of it, as a BEV 
    i.e. nearer, camera wins). With a wrong trailer calibration the tractor's and the trailer's
    sightings of one object land apart and both survive: a false positive, as in a real detector.
 
-Not modeled: occlusion per camera (the export stores one visibility level per annotation, the
-union over cameras), false 2D detections, and classification errors.
+Occlusion: the export stores one visibility level per annotation (the union over cameras), so
+per-camera occlusion is modeled only for the largest occluder, the trailer: a cab camera does not
+see an object when the segment from the camera to the object's center crosses the trailer body
+(:func:`trailer_body`, a box in the trailer frame from the true trailer pose). Not modeled: other
+occluders per camera, false 2D detections and classification errors.
 """
 
 from __future__ import annotations
@@ -79,6 +82,7 @@ class DetectorConfig:
     nms_radius: float = 2.0
     lifting: str = "depth"  # "depth" or "ground"
     min_visibility: int = 2  # annotation visibility level (1..4; 2 = over 40 % of the box in some image)
+    occlusion: bool = True  # the trailer body hides what lies behind it from the cab cameras
     seed: int = 0
 
     def validate(self) -> None:
@@ -143,11 +147,51 @@ def _annotations(view: DatasetView) -> dict[str, list[dict]]:
     return out
 
 
+def trailer_body(view: DatasetView) -> tuple[np.ndarray, np.ndarray]:
+    """The trailer's body as an axis-aligned box ``(lo (3,), hi (3,))`` in the trailer frame.
+
+    From the true rig of the first frame: the rear wall at the trailer cameras, the front at the
+    tractor's rear axle (the real front wall sits ~1 m further ahead; the shorter box only
+    matters for objects beside the trailer's nose), the sides just inside the corner cameras, the
+    floor at 1 m (the van's deck; the open chassis below is ignored) and the roof at the lowest
+    rear camera.
+    """
+    if view.T_global_trailer is None:
+        raise ValueError(f"{view.root}: no trailer_pose table, the trailer body is unknown")
+    T_trailer_ego = inverse(view.T_global_trailer[0]) @ view.T_global_ego[0]
+    rear = (T_trailer_ego @ view.T_ego_cam[0, list(TRAILER_CAMS)])[:, :3, 3]
+    half_w = max(np.abs(rear[:, 1]).max() - 0.1, 0.5)
+    lo = np.array([rear[:, 0].mean() + 0.1, -half_w, 1.0])
+    hi = np.array([T_trailer_ego[0, 3], half_w, rear[:, 2].min()])
+    return lo, hi
+
+
+def segment_hits_box(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the segment p0 -> p1 ``(3,)`` crosses the axis-aligned box ``[lo, hi]`` (slab test)."""
+    d = p1 - p0
+    t0, t1 = 0.0, 1.0
+    for k in range(3):
+        if abs(d[k]) < 1e-12:
+            if not lo[k] <= p0[k] <= hi[k]:
+                return False
+            continue
+        a, b = (lo[k] - p0[k]) / d[k], (hi[k] - p0[k]) / d[k]
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+        if t0 > t1:
+            return False
+    return True
+
+
 def observe(view: DatasetView, cfg: DetectorConfig = DetectorConfig()) -> Observations:
     """The calibration-independent 2D evidence of every camera (see the module docstring)."""
     cfg.validate()
     anns = _annotations(view)
     T_cam_global = inverse(view.T_global_ego[:, None] @ view.T_ego_cam)  # (N, 6, 4, 4) TRUE calibration
+    occlude = cfg.occlusion and view.T_global_trailer is not None
+    if occlude:
+        lo, hi = trailer_body(view)
+        T_trailer_global = inverse(view.T_global_trailer)
+        cab_in_trailer = (T_trailer_global[:, None] @ view.T_global_ego[:, None] @ view.T_ego_cam)[:, :, :3, 3]
     rows, cams, names, p_cam, foot, R_cb, v_cam, score, moving = ([] for _ in range(9))
     for i, tok in enumerate(view.sample_token):
         for a in anns[tok]:
@@ -162,6 +206,10 @@ def observe(view: DatasetView, cfg: DetectorConfig = DetectorConfig()) -> Observ
                 H, W = view.image_size[i, c]
                 if not (0 <= uv[0] < W and 0 <= uv[1] < H):
                     continue
+                if occlude and c in TRACTOR_CAMS:
+                    obj = T_trailer_global[i, :3, :3] @ a["T"][:3, 3] + T_trailer_global[i, :3, 3]
+                    if segment_hits_box(cab_in_trailer[i, c], obj, lo, hi):
+                        continue
                 rng = _seeded(cfg.seed, tok, a["token"], str(c))
                 z_obs = p[2] * max(1.0 + cfg.depth_noise * rng.normal(), 0.05)
                 # The true bottom center, with the annotation's own height (it is what the image shows).

@@ -123,6 +123,7 @@ class DatasetView:
     T_ego_lidar: np.ndarray  # (N, 4, 4)
     K: np.ndarray  # (N, 6, 3, 3)
     image_size: np.ndarray  # (N, 6, 2) int (height, width)
+    T_global_trailer: np.ndarray | None  # (N, 4, 4) from the trailer_pose table, None without it
     tables: Mapping[str, list[dict]] = dataclasses.field(repr=False)
 
     def __len__(self) -> int:
@@ -170,6 +171,7 @@ def load_view(root: str, split: str = "val", version: str | None = None) -> Data
         if sd["is_key_frame"]:
             data_of.setdefault(sd["sample_token"], {})[channel_of_cs[sd["calibrated_sensor_token"]]] = sd
     maneuver_of = {m["sample_token"]: m["name"] for m in tables.get("maneuver", [])}
+    trailer_of = {p["sample_token"]: p for p in tables.get("trailer_pose", [])}
     channels = CAMERA_CHANNELS + (LIDAR_CHANNEL,)
     rows: dict[str, list] = {k: [] for k in ("tok", "scene", "frame", "ts", "man", "sd", "ego", "cs", "size")}
     scenes = []
@@ -209,6 +211,7 @@ def load_view(root: str, split: str = "val", version: str | None = None) -> Data
         maneuver=np.asarray(rows["man"], dtype=object), sd_token=np.asarray(rows["sd"], dtype=object),
         T_global_ego=poses_from_records(rows["ego"]), T_ego_cam=T_sensor[:, :6], T_ego_lidar=T_sensor[:, 6],
         K=K, image_size=np.asarray(rows["size"], np.int64), tables=tables,
+        T_global_trailer=poses_from_records([trailer_of[t] for t in rows["tok"]]) if trailer_of else None,
     )
 
 

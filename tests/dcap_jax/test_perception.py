@@ -306,3 +306,16 @@ def test_detection_table_script_rows_and_bad_source(view, tmp_path):
     with pytest.raises(ValueError, match="source bad.*not a rigid"):
         detection_table.main(["--data", view.root, "--split", "all", "--out", out2, "--source", f"bad={export_path}"])
     assert not os.path.exists(out2)
+
+
+def test_trailer_body_hides_what_lies_behind_it_from_the_cab(view, dataset):
+    lo, hi = detector.trailer_body(view)
+    _, truth = dataset
+    traj, rig, _ = truth[view.scenes[0]]
+    rear = np.asarray(rig.T_trailer_cam[3:6], np.float64)[:, :3, 3]
+    assert lo[0] > rear[:, 0].min() - 0.2 and hi[0] > 5.0 and hi[2] <= rear[:, 2].min() + 1e-9
+    cab = np.array([hi[0] + 4.0, 0.0, 3.0])
+    behind, beside = np.array([lo[0] - 15.0, 0.5, 0.8]), np.array([lo[0] - 15.0, 12.0, 0.8])
+    assert detector.segment_hits_box(cab, behind, lo, hi)
+    assert not detector.segment_hits_box(cab, beside, lo, hi)
+    assert not detector.segment_hits_box(behind, behind + np.array([-5.0, 0.0, 0.0]), lo, hi)
