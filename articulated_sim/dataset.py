@@ -258,10 +258,6 @@ def _model(trailer_type: str, width: int, height: int) -> truck.TruckModel:
     return truck.make_model(truck.TruckConfig(trailer_type=trailer_type, camera=cam))
 
 
-# Not jitted with the model as an argument: truck_geoms needs the model's geom types concrete.
-_truck_geoms_batch = jax.vmap(truck.truck_geoms, in_axes=(None, 0))
-
-
 def _plan(cfg: DatasetConfig) -> tuple[scenarios.Scenario, list[str], list[str], list[int]]:
     """Scenarios, towns, trailer types and clip lengths of every scene (deterministic in the config)."""
     sc = scenarios.sample_scenarios(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.scenes, duration=cfg.duration)
@@ -379,11 +375,11 @@ def _write_one(cfg: DatasetConfig, out: str, i: int, model: truck.TruckModel, sc
     smap = towns.rasterize_map(town, resolution=MAP_RESOLUTION)
     name = scene_name(i)
     export.write_town_map(out, export.TownMap(
-        name=name, location=town_name, layers=dict(zip(smap.names, smap.layers)), origin=smap.origin,
+        name=name, location=town_name, layers=smap.layer_dict(), origin=smap.origin,
         resolution=smap.resolution,
     ))
     tracks = agents.simulate_agents(town.lanes, traj, keys["agents"], agent_cfg)
-    dyn = render.concat_geoms(_truck_geoms_batch(model, jnp.asarray(traj.qpos)), agents.agent_geoms(tracks))
+    dyn = render.concat_geoms(truck.truck_geoms_batch(model, jnp.asarray(traj.qpos)), agents.agent_geoms(tracks))
     static = pack_static(town.geoms, slots)
     K = np.asarray(model.rig.K)
     rgb, instance = _render_clip(static, dyn, np.asarray(traj.T_world_cam), K, cfg.width, cfg.height)
