@@ -11,12 +11,15 @@ a 6-epoch trial), frozen it acts as a fixed random projection and dCAP generaliz
 pose head starts at the static calibration (``static_pose_prior``). A 10x larger learning rate
 (cosine-decayed) and 12 instead of 24 epochs fit the CPU budget.
 
-Expected: dataset generation (minutes, once) plus about 3 minutes of training and evaluation on 2
-CPU cores, then (measured on the mini split, 40 validation frames: a U-turn and a straight scene)
+Expected: 7.5 minutes on a shared 2-core CPU from a missing dataset (6.4 min generating
+data/mini, 1.1 min training 360 steps and evaluating), then on the mini validation split (40
+frames: a U-turn and a straight scene)
 
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 5.647 | 5.245 | 0.302 | 2.056 | 0.378 |
-    | dCAP (w/ CCA, w/ CTA) | 5.347 | 4.921 | 0.310 | 2.057 | 0.371 |
+    | dCAP (w/ CCA, w/ CTA) | 5.331 | 4.904 | 0.312 | 2.054 | 0.356 |
+
+(an earlier generator revision gave dCAP 5.347 m / 0.371 rad).
 
 The margin is thin because the mini split's validation U-turn reaches 47 degrees of articulation
 while its training scenes (straight, single turn, long curve) stay within 35.
