@@ -50,7 +50,10 @@ class CameraConfig:
     hfov_deg: float = 110.0
     cab_height: float = 3.25
     cab_pitch_deg: float = 10.0
-    side_yaw_deg: float = 55.0
+    # 80 deg rather than nuScenes' 55: with a 110 deg FOV the cab side views then reach 25 deg
+    # behind abeam, so the trailer's front corners enter them once the hitch bends (from ~30 deg
+    # articulation), as on mirror-mounted truck cameras.
+    side_yaw_deg: float = 80.0
     rear_height: float = 3.9
     rear_pitch_deg: float = 10.0
     rear_side_yaw_deg: float = 110.0
