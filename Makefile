@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp
 
-.PHONY: train test eval bench bench-sim dataset montage clean-venv
+.PHONY: train test eval bench bench-sim dataset montage params-table detection clean-venv
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,11 +34,22 @@ dataset: $(STAMP)
 montage: $(STAMP)
 	$(PY) -m articulated_sim.viz --out runs/montage
 
+# Timing lives here, never in tests. Each script prints markdown rows with the machine and backend.
 bench-sim: $(STAMP)
-	$(PY) -m benchmarks.bench_sim
+	$(PY) -m benchmarks.bench_physics
+	$(PY) -m benchmarks.bench_render
+	$(PY) -m benchmarks.bench_lidar
 
-bench: $(STAMP)
-	$(PY) -m benchmarks.run_all
+bench: bench-sim
+	$(PY) -m benchmarks.bench_data
+	$(PY) -m benchmarks.bench_model --preset tiny
+	$(PY) -m benchmarks.bench_train
+
+params-table: $(STAMP)
+	$(PY) -m dcap_jax.params_table --preset full
+
+detection: $(STAMP)
+	$(PY) -m experiments.detection_table --data $(DATA) --split all --out runs/detection_mini
 
 clean-venv:
 	rm -rf $(VENV)
