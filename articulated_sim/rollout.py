@@ -95,8 +95,9 @@ def _road_forces(model: TruckModel, phases: jax.Array, s: jax.Array) -> jax.Arra
     k = m.jnt_stiffness
     rear = _road(phases, amp, s)
     front = _road(phases, amp, s + dims.wheelbase)
-    trailer = _road(phases, amp, s + dims.hitch_offset * -1.0 - dims.kingpin_to_axle)
-    track = 1.9
+    # The trailer axle runs about M + L2 behind the tractor's rear axle along the path.
+    trailer = _road(phases, amp, s - dims.hitch_offset - dims.kingpin_to_axle)
+    track = model.cfg.trailer_track
     f = jnp.zeros(m.nv)
     z, pitch, roll = ix.suspension
     f = f.at[z].set(k[z] * 0.25 * jnp.sum(rear + front))

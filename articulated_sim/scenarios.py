@@ -205,8 +205,6 @@ def make_scenario(
         raise ValueError(f"brake must be in [0, 1), got {brake}")
     if radius is not None:
         r_min = cfg.min_turn_radius
-        if name == "roundabout":
-            r_min = max(r_min, cfg.min_turn_radius)
         if not radius >= r_min:
             raise ValueError(
                 f"radius {radius} m is below the truck's turning limit {r_min:.2f} m "

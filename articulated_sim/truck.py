@@ -318,7 +318,6 @@ def truck_xml(cfg: TruckConfig) -> str:
     for i, x in enumerate((-0.62, 0.62)):
         axle_geoms += [_tire(f"trailer_tire_{i}l", x, 0.5 * cfg.trailer_track, 0.0, r, 0.27),
                        _tire(f"trailer_tire_{i}r", x, -0.5 * cfg.trailer_track, 0.0, r, 0.27)]
-    susp = cfg.suspension_damping_ratio
     half_track = 0.5 * cfg.trailer_track
     yaw_range = math.radians(cfg.hitch_yaw_range_deg)
     materials = "\n    ".join(f'<material name="{k}" rgba="{v}"/>' for k, v in _MATERIALS.items())
