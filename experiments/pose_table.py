@@ -34,8 +34,6 @@ import numpy as np
 from dcap_jax import metrics
 from dcap_jax.baselines import sources
 
-log = logging.getLogger("experiments.pose_table")
-
 DEFAULT_RUNS = ("runs/ablation_none", "runs/ablation_cca", "runs/ablation_cta", "runs/ablation_cca_cta")
 CSV_COLUMNS = ("method", "dT", "dx", "dy", "dz", "rra_rad", "rra_deg", "n")
 

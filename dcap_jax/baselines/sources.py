@@ -29,7 +29,6 @@ Normalized-scale methods (VGGT, DUSt3R, COLMAP) enter through a file format,
 from __future__ import annotations
 
 import dataclasses
-import logging
 
 import jax
 import jax.numpy as jnp
@@ -38,8 +37,6 @@ import numpy as np
 from dcap_jax import geometry as geo
 from dcap_jax import metrics
 from dcap_jax.baselines import hitch, kalman, static
-
-log = logging.getLogger(__name__)
 
 NUM_CAMS = 6
 FRONT, BACK = 0, 3  # CAM_FRONT and CAM_BACK rows of the six cameras

@@ -5,7 +5,6 @@ readings of both units) is shared by every test.
 """
 
 import dataclasses
-import os
 
 import jax
 import numpy as np
