@@ -683,8 +683,11 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
         raise ValueError(f"{name}: the road network needs {b.essential} geoms, more than max_geoms="
                          f"{config.max_geoms}; raise TownConfig.max_geoms or shorten the path")
 
-    # Sidewalks along every road, interrupted where they would lie on another road.
+    # Sidewalks along every road, interrupted where they would lie on another road. A long path with
+    # many side streets can have more sidewalk pieces than geom slots: runs that would leave less
+    # than ``reserve`` slots for crosswalks and standing objects are dropped (path road's first).
     walk_rects = []
+    reserve = config.max_geoms // 8
     if pre.sidewalk_width > 0:
         sw = pre.sidewalk_width
         for line, hw in roads:
@@ -694,6 +697,8 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
                 for s0, s1 in _runs(free, 4):
                     seg = edge[s0:s1]
                     r = _chain_rects(seg, _breakpoints(seg, tol=0.3), 0.5 * sw)
+                    if b.n() + len(r) > config.max_geoms - reserve:
+                        continue
                     walk_rects.append(r)
                     b.flat(r, _CURB, _CURB, (0.62, 0.61, 0.58), "sidewalk", TEX_TILES, "walkway")
                     walk = seg if side > 0 else seg[::-1]
@@ -710,6 +715,8 @@ def build_town(name: str, key: jax.Array, path_xy, config: TownConfig = TownConf
                     d = line[min(j + 1, len(line) - 1)] - line[max(j - 1, 0)]
                     yaw = math.atan2(d[1], d[0]) + 0.5 * math.pi
                     r = np.array([[line[j, 0], line[j, 1], hw, 1.5, yaw]])
+                    if b.n() >= config.max_geoms - reserve:
+                        continue
                     b.flat(r, _ROAD_TOP + _MARK_THICK, 2 * _MARK_THICK, white, "crosswalk", TEX_ZEBRA, "ped_crossing")
 
     # Everything below stands up: keep it off roads, sidewalks and the truck's swept area. Candidates

@@ -198,3 +198,19 @@ def test_bad_input_raises(name, path, match):
 def test_too_small_geom_budget_raises():
     with pytest.raises(ValueError, match="max_geoms"):
         towns.build_town("Town05", jax.random.key(0), right_turn_path(), towns.TownConfig(max_geoms=64))
+
+
+def test_sidewalks_that_overflow_the_geom_budget_are_dropped():
+    # Regression: sidewalks and crosswalks were laid out after the budget check, so a long path with
+    # many side streets overflowed max_geoms and _finish crashed ("broadcast shape must be non-negative").
+    cfg = towns.TownConfig(max_geoms=128)
+    town = towns.build_town("Town05", jax.random.key(4), right_turn_path(), cfg)
+    full = towns.build_town("Town05", jax.random.key(4), right_turn_path())
+    seg = np.asarray(town.geoms.seg)[: towns.num_geoms(town)]
+    assert town.geoms.type.shape == (cfg.max_geoms,) and towns.num_geoms(town) <= cfg.max_geoms
+    n_walk = int(np.sum(seg == SEG_ID["sidewalk"]))
+    assert 0 < n_walk < int(np.sum(np.asarray(full.geoms.seg) == SEG_ID["sidewalk"]))
+    assert np.isin(seg, STANDING).any()  # the reserve keeps room for buildings, poles, trees
+    lanes = town.lanes
+    # The path road's sidewalks come first, so pedestrians still walk beside the truck.
+    assert np.any(np.asarray(lanes.valid & lanes.on_path) & (np.asarray(lanes.kind) == towns.LANE_SIDEWALK))
