@@ -24,6 +24,8 @@ import os
 from collections import defaultdict
 from typing import Any, Iterable
 
+from articulated_sim.types import CAMERA_NAMES, TRAILER_CAMS
+
 NUSCENES_TABLES: tuple[str, ...] = (
     "attribute",
     "calibrated_sensor",
@@ -46,16 +48,8 @@ EXTRA_TABLES: tuple[str, ...] = ("trailer_pose", "gnss_imu", "maneuver", "map_la
 
 ALL_TABLES = NUSCENES_TABLES + EXTRA_TABLES
 
-CHANNELS: tuple[str, ...] = (
-    "CAM_FRONT",
-    "CAM_FRONT_LEFT",
-    "CAM_FRONT_RIGHT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-    "LIDAR_TOP",
-)
-TRAILER_CHANNELS: tuple[str, ...] = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+CHANNELS: tuple[str, ...] = CAMERA_NAMES + ("LIDAR_TOP",)
+TRAILER_CHANNELS: tuple[str, ...] = tuple(CAMERA_NAMES[i] for i in TRAILER_CAMS)
 
 QUAT_TOL = 1e-6
 # cos(60 deg): a vehicle or box tilted more than this, or a camera whose "down" axis points up,

@@ -70,26 +70,8 @@ def kalman_filter(
     Returns the filtered states ``(T, n)`` and covariances ``(T, n, n)``; the update uses the
     Joseph form for a covariance that stays symmetric positive definite.
     """
-    if angle_dims is None:
-        angle_dims = jnp.zeros(zs.shape[-1], dtype=bool)
-    eye = jnp.eye(x0.shape[0], dtype=x0.dtype)
-
-    def step(carry, inputs):
-        x, P = carry
-        u, z = inputs
-        x = F @ x + B @ u
-        P = F @ P @ F.T + Q
-        y = z - H @ x
-        y = jnp.where(angle_dims, geo.wrap_angle(y), y)
-        S = H @ P @ H.T + R
-        K = jnp.linalg.solve(S.T, (P @ H.T).T).T
-        x = x + K @ y
-        IKH = eye - K @ H
-        P = IKH @ P @ IKH.T + K @ R @ K.T
-        return (x, P), (x, P)
-
-    _, (xs, Ps) = jax.lax.scan(step, (x0, P0), (us, zs))
-    return xs, Ps
+    # A linear model is the EKF's special case: jacfwd of these returns F and H exactly.
+    return extended_kalman_filter(lambda x, u: F @ x + B @ u, lambda x: H @ x, x0, P0, Q, R, us, zs, angle_dims)
 
 
 def extended_kalman_filter(f, h, x0, P0, Q, R, us, zs, angle_dims=None):

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from articulated_sim.nuscenes.reader import find_version
 from dcap_jax import geometry
 
 log = logging.getLogger(__name__)
@@ -71,20 +72,6 @@ def quats_of(T: np.ndarray) -> np.ndarray:
 def inverse(T: np.ndarray) -> np.ndarray:
     """Rigid inverse of ``(..., 4, 4)``."""
     return _x64(geometry.se3_inverse, T)
-
-
-def find_version(root: str) -> str:
-    """The table folder of an export: from dataset.json, else the single ``v1.0-*`` folder."""
-    manifest = os.path.join(root, "dataset.json")
-    if os.path.isfile(manifest):
-        with open(manifest) as f:
-            return json.load(f)["version"]
-    if not os.path.isdir(root):
-        raise ValueError(f"dataset root {root} does not exist")
-    found = sorted(d for d in os.listdir(root) if d.startswith("v1.0-") and os.path.isdir(os.path.join(root, d)))
-    if len(found) != 1:
-        raise ValueError(f"{root}: expected one v1.0-* table folder (or dataset.json), found {found}")
-    return found[0]
 
 
 def read_tables(root: str, version: str) -> dict[str, list[dict]]:
