@@ -47,7 +47,7 @@ from articulated_sim.nuscenes import export, reader
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 2  # bump when the output of a config changes: old folders then refuse to resume
+GENERATOR_VERSION = 3  # bump when the output of a config changes: old folders then refuse to resume
 MAP_RESOLUTION = export.MAP_RESOLUTION
 TURNING = tuple(m for m in scenarios.MANEUVERS if m != "straight")
 
@@ -55,7 +55,12 @@ TURNING = tuple(m for m in scenarios.MANEUVERS if m != "straight")
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
     """What to generate. ``frames`` is the total number of exported (annotated) frames, spread evenly
-    over the scenes; each scene simulates ``duration`` seconds and exports a clip around its maneuver."""
+    over the scenes; each scene simulates ``duration`` seconds and exports a clip around its maneuver.
+
+    ``maneuver_plan`` (empty: the paper's frame shares, shuffled) fixes scene i's maneuver to
+    ``maneuver_plan[i % len(maneuver_plan)]``. ``split`` is ``"random"`` (the paper's 8:2 sequence
+    split) or ``"stratified"`` (every maneuver with two or more scenes lands in train and in val).
+    """
 
     scenes: int = 87
     frames: int = 4533
@@ -73,6 +78,8 @@ class DatasetConfig:
     jpeg_quality: int = 92
     version: str = "v1.0-trainval"
     rollout_chunk: int = 8  # scenarios per batched rollout call (fixed: part of determinism)
+    maneuver_plan: tuple[str, ...] = ()
+    split: str = "random"
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -97,6 +104,11 @@ class DatasetConfig:
             raise ValueError(f"version must look like v1.0-<name>, got {self.version!r}")
         if not 0 <= self.seed < 2**31:
             raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
+        bad = [m for m in self.maneuver_plan if m not in scenarios.MANEUVERS]
+        if bad:
+            raise ValueError(f"unknown maneuvers {bad} in maneuver_plan; choose from {scenarios.MANEUVERS}")
+        if self.split not in ("random", "stratified"):
+            raise ValueError(f"split must be 'random' or 'stratified', got {self.split!r}")
 
     def camera_config(self):
         return dataclasses.replace(truck.TruckConfig().camera, width=self.width, height=self.height)
@@ -109,10 +121,15 @@ class DatasetConfig:
 PRESETS: dict[str, DatasetConfig] = {
     # The paper's scale: 87 scenes, 8 towns, 4,533 annotated 10 Hz frames (52-53 per scene).
     "paper": DatasetConfig(),
-    # make train / tests on a 2-core CPU: one scene per town, 20 frames each, small images.
-    "mini": DatasetConfig(scenes=8, frames=160, width=112, height=64, trailer_types=("53ft",),
+    # make train on a 2-core CPU: two scenes of each high-articulation maneuver, 24 frames each, small
+    # images; the stratified split puts one of each pair into train and the other into val, so
+    # training sees every maneuver (a random split of so few scenes can hide one, e.g. the U-turn).
+    "mini": DatasetConfig(scenes=12, frames=288, width=112, height=64, trailer_types=("53ft",),
                           num_vehicles=6, num_pedestrians=3, num_cyclists=1, lidar_channels=16,
-                          lidar_azimuths=180, version="v1.0-mini"),
+                          lidar_azimuths=180, version="v1.0-mini",
+                          maneuver_plan=("u_turn", "roundabout", "single_turn", "turn_sequence", "long_curve",
+                                         "lane_change"),
+                          split="stratified"),
 }
 
 
@@ -260,7 +277,10 @@ def _model(trailer_type: str, width: int, height: int) -> truck.TruckModel:
 
 def _plan(cfg: DatasetConfig) -> tuple[scenarios.Scenario, list[str], list[str], list[int]]:
     """Scenarios, towns, trailer types and clip lengths of every scene (deterministic in the config)."""
-    sc = scenarios.sample_scenarios(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.scenes, duration=cfg.duration)
+    plan = cfg.maneuver_plan
+    names = [plan[i % len(plan)] for i in range(cfg.scenes)] if plan else None
+    sc = scenarios.sample_scenarios(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.scenes, duration=cfg.duration,
+                                    names=names)
     town_of = [cfg.towns[i % len(cfg.towns)] for i in range(cfg.scenes)]
     trailer_of = [cfg.trailer_types[i % len(cfg.trailer_types)] for i in range(cfg.scenes)]
     return sc, town_of, trailer_of, cfg.frames_per_scene()
@@ -361,7 +381,10 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool) -> dict[str, int]:
     bar.close()
     manifest = {"maneuvers": list(scenarios.MANEUVERS), "generator": cfg_json, "towns": list(cfg.towns),
                 "trailer_types": list(cfg.trailer_types)}
-    return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest)
+    strata = None
+    if cfg.split == "stratified":
+        strata = {scene_name(i): scenarios.MANEUVERS[int(m)] for i, m in enumerate(np.asarray(sc.maneuver))}
+    return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest, strata=strata)
 
 
 def _write_one(cfg: DatasetConfig, out: str, i: int, model: truck.TruckModel, scenario: scenarios.Scenario,

@@ -29,6 +29,7 @@ scenario: ``Trajectory.maneuver`` repeats the scenario's maneuver on every frame
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -327,8 +328,11 @@ def _draw(name: str, rng: np.random.Generator, cfg: TruckConfig) -> dict:
 
 
 def sample_scenarios(key: jax.Array, n: int, duration: float = 20.0, cfg: TruckConfig = TruckConfig(),
-                     shares: dict[str, float] = FRAME_SHARES) -> Scenario:
+                     shares: dict[str, float] = FRAME_SHARES, names: Sequence[str] | None = None) -> Scenario:
     """A batch of n scenarios of one duration whose maneuver mix follows ``shares`` (frames).
+
+    ``names`` (n maneuver names), when given, fixes the maneuver of each scenario in that order
+    instead (``shares`` is then unused); the parameters are still drawn.
 
     Counts per maneuver are fixed by largest-remainder rounding (so small batches still match
     the shares as well as integers can), the order is shuffled, and each scenario's speed,
@@ -340,10 +344,15 @@ def sample_scenarios(key: jax.Array, n: int, duration: float = 20.0, cfg: TruckC
     unknown = set(shares) - set(MANEUVERS)
     if unknown:
         raise ValueError(f"unknown maneuvers in shares: {sorted(unknown)}")
+    if names is not None:
+        names = list(names)
+        if len(names) != n or set(names) - set(MANEUVERS):
+            raise ValueError(f"names must be {n} names out of {MANEUVERS}, got {names}")
     seed = np.asarray(jax.random.randint(key, (2,), 0, np.iinfo(np.int32).max))
     rng = np.random.default_rng(seed)
-    names = [k for k, c in frame_counts(n, shares).items() for _ in range(c)]
-    rng.shuffle(names)
+    if names is None:
+        names = [k for k, c in frame_counts(n, shares).items() for _ in range(c)]
+        rng.shuffle(names)
     out = []
     for name in names:
         sc = None

@@ -444,6 +444,26 @@ def make_splits(scene_names: Sequence[str], seed: int, val_fraction: float = 0.2
     return {SPLIT_KEYS["train"]: train, SPLIT_KEYS["val"]: val}
 
 
+def make_stratified_splits(strata: Mapping[str, str], seed: int, val_fraction: float = 0.2) -> dict[str, list[str]]:
+    """A sequence-level split that keeps every stratum (e.g. a scene's maneuver) in both splits.
+
+    ``strata`` maps scene name -> stratum. A stratum of k >= 2 scenes puts round(val_fraction * k)
+    of them, but at least 1 and at most k - 1, into val (drawn with ``seed``); a stratum of one
+    scene stays in train. Small benchmarks need this: a random split can put the only scene of a
+    maneuver into val, so training never sees it.
+    """
+    rng = np.random.default_rng(seed)
+    val = []
+    for stratum in sorted(set(strata.values())):
+        names = sorted(n for n, s in strata.items() if s == stratum)
+        if len(names) < 2:
+            continue
+        n_val = min(max(int(round(val_fraction * len(names))), 1), len(names) - 1)
+        val += [names[i] for i in rng.permutation(len(names))[:n_val]]
+    train = sorted(n for n in strata if n not in val)
+    return {SPLIT_KEYS["train"]: train, SPLIT_KEYS["val"]: sorted(val)}
+
+
 def complete_scenes(root: str) -> list[str]:
     """Names of the scene folders that were fully written (hold their tables.json)."""
     folder = os.path.join(root, "samples")
@@ -455,8 +475,12 @@ def complete_scenes(root: str) -> list[str]:
     )
 
 
-def finalize(root: str, version: str, split_seed: int, manifest: Mapping[str, Any] | None = None) -> dict[str, int]:
+def finalize(root: str, version: str, split_seed: int, manifest: Mapping[str, Any] | None = None,
+             strata: Mapping[str, str] | None = None) -> dict[str, int]:
     """Merge the complete scenes into ``<root>/<version>/``, check the schema, write splits and manifest.
+
+    Splits: the paper's random 8:2 sequence split (:func:`make_splits`), or with ``strata`` (scene
+    name -> stratum, covering every scene) :func:`make_stratified_splits` at the same fraction.
 
     Returns the number of records per table.
     """
@@ -513,7 +537,14 @@ def finalize(root: str, version: str, split_seed: int, manifest: Mapping[str, An
             json.dump(tables[name], f, indent=1)
     scene_names = [p["meta"]["name"] for p in parts]
     with open(os.path.join(tmp, "splits.json"), "w") as f:
-        json.dump(make_splits(scene_names, split_seed), f, indent=1)
+        if strata is None:
+            splits = make_splits(scene_names, split_seed)
+        else:
+            missing = sorted(set(scene_names) - set(strata))
+            if missing:
+                raise ValueError(f"strata name no stratum for scenes {missing}")
+            splits = make_stratified_splits({n: strata[n] for n in scene_names}, split_seed)
+        json.dump(splits, f, indent=1)
     if os.path.isdir(final):
         old = os.path.join(root, f".{version}.old")
         if os.path.isdir(old):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from articulated_sim import agents, dataset, render, scenarios, towns, types
-from articulated_sim.nuscenes import synthetic
+from articulated_sim.nuscenes import export, synthetic
 from dcap_jax import geometry
 
 
@@ -28,7 +28,31 @@ def test_paper_preset_matches_the_paper_scale():
     assert max(per) - min(per) <= 1
     mini = dataset.PRESETS["mini"]
     mini.validate()
-    assert mini.scenes * 20 == mini.frames and (mini.width, mini.height) == (112, 64)
+    assert mini.scenes * 24 == mini.frames and (mini.width, mini.height) == (112, 64)
+
+
+def test_mini_plan_shows_every_maneuver_in_train_and_val():
+    cfg = dataset.PRESETS["mini"]
+    sc, _, _, _ = dataset._plan(cfg)
+    got = [scenarios.MANEUVERS[int(m)] for m in np.asarray(sc.maneuver)]
+    assert got == [cfg.maneuver_plan[i % len(cfg.maneuver_plan)] for i in range(cfg.scenes)]
+    assert {"u_turn", "roundabout", "single_turn", "turn_sequence", "long_curve", "lane_change"} <= set(got)
+    strata = {dataset.scene_name(i): m for i, m in enumerate(got)}
+    splits = export.make_stratified_splits(strata, seed=cfg.seed)
+    train, val = splits[export.SPLIT_KEYS["train"]], splits[export.SPLIT_KEYS["val"]]
+    assert sorted(train + val) == sorted(strata) and not set(train) & set(val)
+    assert {strata[n] for n in train} == {strata[n] for n in val} == set(got)
+
+
+def test_stratified_split_fraction_and_singletons():
+    strata = {f"s{i:02d}": ("a" if i < 10 else "b" if i < 13 else "c") for i in range(14)}
+    splits = export.make_stratified_splits(strata, seed=1)
+    val = splits[export.SPLIT_KEYS["val"]]
+    assert sum(strata[n] == "a" for n in val) == 2 and sum(strata[n] == "b" for n in val) == 1
+    assert "s13" in splits[export.SPLIT_KEYS["train"]]  # a lone scene stays in train
+    assert splits == export.make_stratified_splits(strata, seed=1)
+    others = [export.make_stratified_splits(strata, seed=k)[export.SPLIT_KEYS["val"]] for k in range(2, 6)]
+    assert any(v != val for v in others)
 
 
 @pytest.mark.parametrize(
@@ -41,6 +65,8 @@ def test_paper_preset_matches_the_paper_scale():
         (dict(trailer_types=("60ft",)), "trailer types"),
         (dict(width=3), "width"),
         (dict(version="trainval"), "version"),
+        (dict(maneuver_plan=("u_turn", "wheelie")), "maneuver_plan"),
+        (dict(split="kfold"), "split"),
     ],
 )
 def test_bad_config_is_refused_before_anything_runs(change, match):
@@ -135,7 +161,7 @@ def test_cli_overrides_and_refuses_a_changed_config(tmp_path):
         preset="mini", out="x", scenes=4, frames=None, width=None, height=None, seed=3, duration=None,
         towns="Town01,Town02", trailer_types=None)
     cfg = dataset._config_from_args(p)
-    assert (cfg.scenes, cfg.frames, cfg.seed, cfg.towns) == (4, 80, 3, ("Town01", "Town02"))
+    assert (cfg.scenes, cfg.frames, cfg.seed, cfg.towns) == (4, 96, 3, ("Town01", "Town02"))
     out = tmp_path / "d"
     out.mkdir()
     (out / "generator_config.json").write_text(json.dumps(dataclasses.asdict(cfg) | {"generator_version": 0}))
