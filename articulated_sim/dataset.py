@@ -2,7 +2,7 @@
 
 CLI::
 
-    python -m articulated_sim.dataset --preset mini --out data/mini        # ~8 short scenes, 112x64
+    python -m articulated_sim.dataset --preset mini --out data/mini        # 18 short scenes, 112x64
     python -m articulated_sim.dataset --out data/stt4at                    # the paper's scale (default)
     python -m articulated_sim.dataset --preset mini --out data/mini --scenes 4 --width 224 --height 128
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
@@ -13,6 +13,10 @@ type (``vmap`` over scenarios, ``lax.scan`` over frames); each scene then gets i
 maneuver's path, agents driving its lanes, the exported clip of ``frames`` frames cut around the
 maneuver, six camera images (batched over frames and cameras), a LiDAR sweep and two GNSS-IMU
 units per frame, and is written by :mod:`articulated_sim.nuscenes.export`.
+
+Splits: the paper's random 8:2 sequence split, or (``split="stratified"``, the mini preset, whose
+scenes follow a fixed maneuver and direction plan) one stratified by maneuver and turn direction,
+so that training sees every maneuver both ways (docs/dataset.md).
 
 Determinism and resume: every random draw derives from ``seed`` and the scene index, and rollouts
 always run in the same fixed chunks, so a run interrupted at any point and started again produces
@@ -58,8 +62,10 @@ class DatasetConfig:
     over the scenes; each scene simulates ``duration`` seconds and exports a clip around its maneuver.
 
     ``maneuver_plan`` (empty: the paper's frame shares, shuffled) fixes scene i's maneuver to
-    ``maneuver_plan[i % len(maneuver_plan)]``. ``split`` is ``"random"`` (the paper's 8:2 sequence
-    split) or ``"stratified"`` (every maneuver with two or more scenes lands in train and in val).
+    ``maneuver_plan[i % len(maneuver_plan)]``, ``direction_plan`` (empty: drawn) its turn direction
+    (+1 left, -1 right) to ``direction_plan[i % len(direction_plan)]``. ``split`` is ``"random"``
+    (the paper's 8:2 sequence split) or ``"stratified"`` (by maneuver and direction: every such
+    stratum with two or more scenes lands in train and in val, a single scene in train).
     """
 
     scenes: int = 87
@@ -79,6 +85,7 @@ class DatasetConfig:
     version: str = "v1.0-trainval"
     rollout_chunk: int = 8  # scenarios per batched rollout call (fixed: part of determinism)
     maneuver_plan: tuple[str, ...] = ()
+    direction_plan: tuple[int, ...] = ()
     split: str = "random"
 
     def validate(self) -> None:
@@ -107,6 +114,8 @@ class DatasetConfig:
         bad = [m for m in self.maneuver_plan if m not in scenarios.MANEUVERS]
         if bad:
             raise ValueError(f"unknown maneuvers {bad} in maneuver_plan; choose from {scenarios.MANEUVERS}")
+        if set(self.direction_plan) - {-1, 1}:
+            raise ValueError(f"direction_plan holds +1 (left) or -1 (right), got {self.direction_plan}")
         if self.split not in ("random", "stratified"):
             raise ValueError(f"split must be 'random' or 'stratified', got {self.split!r}")
 
@@ -121,15 +130,16 @@ class DatasetConfig:
 PRESETS: dict[str, DatasetConfig] = {
     # The paper's scale: 87 scenes, 8 towns, 4,533 annotated 10 Hz frames (52-53 per scene).
     "paper": DatasetConfig(),
-    # make train on a 2-core CPU: two scenes of each high-articulation maneuver, 24 frames each, small
-    # images; the stratified split puts one of each pair into train and the other into val, so
-    # training sees every maneuver (a random split of so few scenes can hide one, e.g. the U-turn).
-    "mini": DatasetConfig(scenes=12, frames=288, width=112, height=64, trailer_types=("53ft",),
+    # make train on a 2-core CPU: three scenes of each high-articulation maneuver (right, left, right),
+    # 24 frames each, small images. The stratified split puts one right-hand scene of each maneuver
+    # into val and the other two into train, so training sees every maneuver in both directions (a
+    # random split of so few scenes can hide one, e.g. the only U-turn, or all right turns).
+    "mini": DatasetConfig(scenes=18, frames=432, width=112, height=64, trailer_types=("53ft",),
                           num_vehicles=6, num_pedestrians=3, num_cyclists=1, lidar_channels=16,
                           lidar_azimuths=180, version="v1.0-mini",
                           maneuver_plan=("u_turn", "roundabout", "single_turn", "turn_sequence", "long_curve",
                                          "lane_change"),
-                          split="stratified"),
+                          direction_plan=(-1,) * 6 + (1,) * 6, split="stratified"),
 }
 
 
@@ -279,8 +289,10 @@ def _plan(cfg: DatasetConfig) -> tuple[scenarios.Scenario, list[str], list[str],
     """Scenarios, towns, trailer types and clip lengths of every scene (deterministic in the config)."""
     plan = cfg.maneuver_plan
     names = [plan[i % len(plan)] for i in range(cfg.scenes)] if plan else None
+    dirs = cfg.direction_plan
+    directions = [dirs[i % len(dirs)] for i in range(cfg.scenes)] if dirs else None
     sc = scenarios.sample_scenarios(jax.random.fold_in(jax.random.key(cfg.seed), 0), cfg.scenes, duration=cfg.duration,
-                                    names=names)
+                                    names=names, directions=directions)
     town_of = [cfg.towns[i % len(cfg.towns)] for i in range(cfg.scenes)]
     trailer_of = [cfg.trailer_types[i % len(cfg.trailer_types)] for i in range(cfg.scenes)]
     return sc, town_of, trailer_of, cfg.frames_per_scene()
@@ -383,7 +395,8 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool) -> dict[str, int]:
                 "trailer_types": list(cfg.trailer_types)}
     strata = None
     if cfg.split == "stratified":
-        strata = {scene_name(i): scenarios.MANEUVERS[int(m)] for i, m in enumerate(np.asarray(sc.maneuver))}
+        strata = {scene_name(i): f"{scenarios.MANEUVERS[int(m)]}/{int(d):+d}"
+                  for i, (m, d) in enumerate(zip(np.asarray(sc.maneuver), np.asarray(sc.direction)))}
     return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest, strata=strata)
 
 

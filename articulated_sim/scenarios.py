@@ -328,11 +328,13 @@ def _draw(name: str, rng: np.random.Generator, cfg: TruckConfig) -> dict:
 
 
 def sample_scenarios(key: jax.Array, n: int, duration: float = 20.0, cfg: TruckConfig = TruckConfig(),
-                     shares: dict[str, float] = FRAME_SHARES, names: Sequence[str] | None = None) -> Scenario:
+                     shares: dict[str, float] = FRAME_SHARES, names: Sequence[str] | None = None,
+                     directions: Sequence[int] | None = None) -> Scenario:
     """A batch of n scenarios of one duration whose maneuver mix follows ``shares`` (frames).
 
     ``names`` (n maneuver names), when given, fixes the maneuver of each scenario in that order
-    instead (``shares`` is then unused); the parameters are still drawn.
+    instead (``shares`` is then unused); ``directions`` (n values, +1 left / -1 right) likewise fixes
+    each turn's direction. The other parameters are still drawn.
 
     Counts per maneuver are fixed by largest-remainder rounding (so small batches still match
     the shares as well as integers can), the order is shuffled, and each scenario's speed,
@@ -348,17 +350,21 @@ def sample_scenarios(key: jax.Array, n: int, duration: float = 20.0, cfg: TruckC
         names = list(names)
         if len(names) != n or set(names) - set(MANEUVERS):
             raise ValueError(f"names must be {n} names out of {MANEUVERS}, got {names}")
+    if directions is not None and (len(directions) != n or set(directions) - {-1, 1}):
+        raise ValueError(f"directions must be {n} values of +1 or -1, got {list(directions)}")
     seed = np.asarray(jax.random.randint(key, (2,), 0, np.iinfo(np.int32).max))
     rng = np.random.default_rng(seed)
     if names is None:
         names = [k for k, c in frame_counts(n, shares).items() for _ in range(c)]
         rng.shuffle(names)
     out = []
-    for name in names:
+    for j, name in enumerate(names):
         sc = None
         for _ in range(100):
             params = _draw(name, rng, cfg)
             kwargs = dict(direction=int(rng.choice([-1, 1])), duration=duration, lead=rng.uniform(5.0, 20.0), cfg=cfg)
+            if directions is not None:
+                kwargs["direction"] = int(directions[j])  # drawn anyway: the other draws stay the same
             # A maneuver too long for the duration is driven faster, up to the lateral limit.
             for _ in range(12):
                 try:

@@ -37,11 +37,15 @@ def test_mini_plan_shows_every_maneuver_in_train_and_val():
     got = [scenarios.MANEUVERS[int(m)] for m in np.asarray(sc.maneuver)]
     assert got == [cfg.maneuver_plan[i % len(cfg.maneuver_plan)] for i in range(cfg.scenes)]
     assert {"u_turn", "roundabout", "single_turn", "turn_sequence", "long_curve", "lane_change"} <= set(got)
-    strata = {dataset.scene_name(i): m for i, m in enumerate(got)}
+    dirs = np.asarray(sc.direction).astype(int).tolist()
+    assert dirs == [cfg.direction_plan[i % len(cfg.direction_plan)] for i in range(cfg.scenes)]
+    strata = {dataset.scene_name(i): f"{m}/{d:+d}" for i, (m, d) in enumerate(zip(got, dirs))}
     splits = export.make_stratified_splits(strata, seed=cfg.seed)
     train, val = splits[export.SPLIT_KEYS["train"]], splits[export.SPLIT_KEYS["val"]]
     assert sorted(train + val) == sorted(strata) and not set(train) & set(val)
-    assert {strata[n] for n in train} == {strata[n] for n in val} == set(got)
+    # Training sees every maneuver turning both ways; val holds every maneuver too.
+    assert {strata[n] for n in train} == set(strata.values())
+    assert {strata[n].split("/")[0] for n in val} == set(got)
 
 
 def test_stratified_split_fraction_and_singletons():
@@ -67,6 +71,7 @@ def test_stratified_split_fraction_and_singletons():
         (dict(version="trainval"), "version"),
         (dict(maneuver_plan=("u_turn", "wheelie")), "maneuver_plan"),
         (dict(split="kfold"), "split"),
+        (dict(direction_plan=(1, 0)), "direction_plan"),
     ],
 )
 def test_bad_config_is_refused_before_anything_runs(change, match):
