@@ -5,24 +5,32 @@ Run:
     # or: python -m experiments.train --config default
 
 The encoder is the VGGT-shaped stub with random weights (no pretrained weights exist for it).
-It stays frozen, as in the paper: trained together with the decoder on the mini split's six
-training scenes it overfit their towns (validation ΔT 5.86 m vs 5.65 m for static calibration in
+It stays frozen, as in the paper: trained together with the decoder on the earlier 8-scene mini's
+six training scenes it overfit their towns (validation ΔT 5.86 m vs 5.65 m for static calibration in
 a 6-epoch trial), frozen it acts as a fixed random projection and dCAP generalizes better. The
 pose head starts at the static calibration (``static_pose_prior``). A 10x larger learning rate
 (cosine-decayed) and 12 instead of 24 epochs fit the CPU budget.
 
-Expected: 7.5 minutes on a shared 2-core CPU from a missing dataset (6.4 min generating
-data/mini, 1.1 min training 360 steps and evaluating), then on the mini validation split (40
-frames: a U-turn and a straight scene)
+Expected (measured on an idle 2-core CPU, load ~1; 18-scene mini, stratified split): 5.9 minutes
+from a missing dataset (4.5 min generating data/mini, 1.3 min training 864 steps and evaluating),
+then on the mini validation split (144 frames: one right-hand scene of each of U-turn, roundabout,
+single turn, turn sequence, long curve, lane change)
 
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
-    | Static Calibration | 5.647 | 5.245 | 0.302 | 2.056 | 0.378 |
-    | dCAP (w/ CCA, w/ CTA) | 5.331 | 4.904 | 0.312 | 2.054 | 0.356 |
+    | Static Calibration | 4.936 | 4.674 | 0.202 | 1.424 | 0.329 |
+    | dCAP (w/ CCA, w/ CTA) | 7.764 | 7.429 | 0.348 | 1.835 | 0.467 |
 
-(an earlier generator revision gave dCAP 5.347 m / 0.371 rad).
-
-The margin is thin because the mini split's validation U-turn reaches 47 degrees of articulation
-while its training scenes (straight, single turn, long curve) stay within 35.
+dCAP does NOT beat static calibration here. It fits the 12 training scenes (training ΔT ~0.5-1 m)
+and is worse than static on validation from the first epoch on. None of these changes helped
+(validation ΔT / RRA at the end): a trainable encoder 7.82 m / 0.515 rad; lr 3e-4 8.09 / 0.602;
+lr 1e-4 for 8 epochs 6.68 / 0.479; batch 8 at lr 3e-4 for 8 epochs 6.93 / 0.478; no refinement
+context, lr 3e-4, 4 epochs 6.80 / 0.392. The data is not what blocks it: a two-parameter linear
+fit of the articulation angle on the current frame's ego-motion curvature (dyaw / dx) has a 5.8
+deg mean error on validation (18.8 deg for a constant), but dCAP only sees the ego motion as an
+offset on CTA's layer-normalised keys and values, and the cab side cameras see the trailer only
+beyond ~30 deg of articulation, so what it learns from the random-feature tokens does not carry
+over to new scenes. On the earlier 8-scene mini (its only U-turn in validation, 2 s clips) this
+config gave static 5.647 m / 0.378 rad vs dCAP 5.331 m / 0.356 rad.
 """
 
 from dcap_jax.train import DataConfig, OptimConfig, TrainConfig
