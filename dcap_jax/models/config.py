@@ -47,6 +47,11 @@ class DCAPConfig:
     # nominal (static) calibration saves the optimizer from crawling ~15 m of translation at lr 1e-4.
     pose_prior: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     ls_init: float = 0.01  # LayerScale initial value
+    # Per-component scale of CTA's ego motion (dx, dy, dyaw) before W_delta: a reparametrization of
+    # W_delta that brings a 10 Hz yaw step (~0.01-0.1 rad) to the order of the metre steps, so Adam
+    # moves all three columns at the same pace. With (1, 1, 1) the tiny model on data/mini never
+    # learned the articulation (validation ΔT 7.76 m vs 4.94 m static); with (1, 1, 20) 3.25 m.
+    ego_scale: tuple[float, float, float] = (1.0, 1.0, 20.0)
     attention_impl: str | None = None  # jax.nn.dot_product_attention implementation ("cudnn" on GPU)
 
     @property
@@ -123,6 +128,8 @@ def get_config(preset: str, **overrides) -> DCAPConfig:
     fields.update(overrides)
     if "image_size" in fields:
         fields["image_size"] = tuple(fields["image_size"])
+    if "ego_scale" in fields:
+        fields["ego_scale"] = tuple(float(v) for v in fields["ego_scale"])
     if "pose_prior" in fields:
         fields["pose_prior"] = tuple(float(v) for v in fields["pose_prior"])
     cfg = DCAPConfig(**fields)

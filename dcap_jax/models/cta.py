@@ -35,7 +35,7 @@ class CameraTemporalAttention(nn.Module):
         dp = geometry.planar_motion_to_last(ego_motion)
         valid = history_valid[..., None]
         hist = jnp.where(valid, rear_tokens, cur[:, None])
-        dp = jnp.where(valid, dp, 0.0)
+        dp = jnp.where(valid, dp, 0.0) * jnp.asarray(cfg.ego_scale, dp.dtype)
         aligned = hist + nn.Dense(hist.shape[-1], name="ego_embed")(dp)
         norm = nn.LayerNorm(epsilon=LN_EPS, dtype=dt, name="norm")
         out = Attention(cfg.dec_heads, dtype=dt, implementation=cfg.attention_impl, name="attn")(
