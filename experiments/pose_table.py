@@ -38,8 +38,12 @@ DEFAULT_RUNS = ("runs/ablation_none", "runs/ablation_cca", "runs/ablation_cta", 
 CSV_COLUMNS = ("method", "dT", "dx", "dy", "dz", "rra_rad", "rra_deg", "n")
 
 
-def dcap_predictions(run_dir: str, split: sources.Split, step: int | str = "best") -> tuple[str, np.ndarray]:
-    """A training run's predictions on ``split`` -> ``(row name, T_front_rear (N, 4, 4))`` in split order."""
+def dcap_predictions(run_dir: str, split: sources.Split, step: int | str = "latest") -> tuple[str, np.ndarray]:
+    """A training run's predictions on ``split`` -> ``(row name, T_front_rear (N, 4, 4))`` in split order.
+
+    The latest checkpoint, not the best: "best" is chosen by validation ΔT, and scoring it on that
+    same validation split would flatter every dCAP row.
+    """
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
