@@ -3,9 +3,14 @@
 Run:
     python -m experiments.train --config ablation_cta
 
-Expected: like default.py (about 10 minutes on 2 CPU cores); prints the pose table with the row
-"dCAP (w/o CCA, w/ CTA)" next to Static Calibration. Compare the four
-ablation runs with `python -m experiments.eval --run runs/ablation_cta`.
+Expected, with data/mini present (the 18-scene mini, 2-core CPU, 2026-12-12): about 1.5 minutes of
+training and evaluation, then the pose table on the validation split (144 frames) with
+
+    | Static Calibration | 4.936 | ... | 0.329 |
+    | dCAP (w/o CCA, w/ CTA) | 2.346 | ... | 0.178 |
+
+(ΔT m, RRA rad). Compare the four ablation runs with `python -m experiments.pose_table`, or
+re-evaluate this one with `python -m experiments.eval --run runs/ablation_cta`.
 """
 
 import dataclasses
