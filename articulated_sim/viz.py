@@ -236,8 +236,7 @@ def _scene_frames(cfg: MontageConfig):
     traj = rollout.rollout_jit(model, scenario, k_roll)
     town = towns.build_town(cfg.town, k_town, scenarios.reference_path(scenario))
     accel = render.build_accel(town.geoms)
-    # Not jitted: truck_geoms indexes NumPy model fields with its geom ids, which must stay concrete.
-    truck_g = jax.vmap(truck.truck_geoms, in_axes=(None, 0))(model, traj.qpos)
+    truck_g = truck.truck_geoms_batch(model, traj.qpos)
     parts = [truck_g]
     if cfg.vehicles + cfg.pedestrians > 0:
         tracks = agents.simulate_agents(
