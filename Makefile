@@ -22,8 +22,11 @@ RUN ?= runs/default
 eval: $(STAMP)
 	$(PY) -m experiments.eval --run $(RUN)
 
+# Two pytest workers, one test file each at a time (module fixtures are built once): most of the
+# suite is single-threaded XLA compilation, so both cores of a 2-core machine work.
+TEST_WORKERS ?= 2
 test: lint
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

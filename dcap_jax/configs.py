@@ -16,6 +16,7 @@ import numpy as np
 from dcap_jax.augment import AugmentConfig
 from dcap_jax.models import dcap
 from dcap_jax.stt4at import geometry as geo
+from dcap_jax.stt4at.reader import EGO_MOTION_SOURCES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +47,9 @@ class DataConfig:
     val_split: str = "val"
     worker_count: int = 0
     generate_preset: str = "default"  # what `make train` generates when root is missing
+    # CTA's ego motion and the kinematic prior: "poses" (the export's true ego poses) or "odometry"
+    # (the tractor's noisy wheel speed and gyro, the hitch-kinematics baseline's own input).
+    ego_motion: str = "poses"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +99,8 @@ class TrainConfig:
             (self.optim.grad_clip_norm >= 0, f"optim.grad_clip_norm must be >= 0, got {self.optim.grad_clip_norm}"),
             (self.loss.w_trans >= 0 and self.loss.w_rot >= 0 and self.loss.w_trans + self.loss.w_rot > 0,
              f"loss weights must be >= 0 and not both 0, got {self.loss}"),
+            (self.data.ego_motion in EGO_MOTION_SOURCES,
+             f"data.ego_motion must be one of {EGO_MOTION_SOURCES}, got {self.data.ego_motion!r}"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -167,15 +167,23 @@ class BenchmarkSource:
         }
 
 
-def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool = False) -> BenchmarkSource:
+def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool = False,
+                ego_motion: str = "poses") -> BenchmarkSource:
     """The random-access source of ``split`` of the export at ``root`` (schema-checked on load).
 
     ``truck``: add the ``arms`` and ``kin`` fields (:func:`dcap_jax.truck_inputs.truck_inputs`).
+    ``ego_motion``: what CTA's ego motion and the kinematic prior are computed from, ``"poses"``
+    (the export's true ego poses) or ``"odometry"`` (the tractor's noisy wheel speed and gyro, as
+    the hitch-kinematics baseline uses: :func:`reader.odometry_ego_motion`).
     """
     image_size = _check_image_size(image_size)
+    if ego_motion not in reader.EGO_MOTION_SOURCES:
+        raise ValueError(f"ego_motion must be one of {reader.EGO_MOTION_SOURCES}, got {ego_motion!r}")
     if not os.path.isdir(root):
         raise ValueError(f"dataset root {root} does not exist (generate it: python -m articulated_sim.dataset)")
     index = reader.load_frame_index(root, check=True)
+    if ego_motion == "odometry":
+        index = dataclasses.replace(index, prev_ego_motion=reader.odometry_ego_motion(root, index))
     scenes = list(index.scene_names) if split == "all" else split_scenes(root, split)
     rows = index.frames_of(scenes)
     if rows.size == 0:
@@ -295,7 +303,7 @@ class GrainSource:
     Evaluation (``train=False``): dataset order, the last partial batch kept.
 
     ``batch_size`` is global; each process yields ``batch_size // shard_count`` rows. ``truck``:
-    samples carry ``arms`` and ``kin`` (see the module docstring).
+    samples carry ``arms`` and ``kin`` (see the module docstring). ``ego_motion``: see :func:`make_source`.
     """
 
     def __init__(
@@ -311,6 +319,7 @@ class GrainSource:
         shard_count: int = 1,
         worker_count: int = 0,
         truck: bool = False,
+        ego_motion: str = "poses",
     ):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -323,7 +332,7 @@ class GrainSource:
         if batch_size % shard_count:
             raise ValueError(f"batch_size {batch_size} is not divisible by the {shard_count} processes")
         local = batch_size // shard_count
-        self.source = make_source(root, split, tuple(image_size), truck)
+        self.source = make_source(root, split, tuple(image_size), truck, ego_motion)
         ds = grain.MapDataset.source(self.source)
         if train:
             ds = ds.shuffle(seed=seed)
@@ -361,7 +370,7 @@ def benchmark_sources(cfg: TrainConfig, model_cfg: DCAPConfig) -> tuple[GrainSou
     :func:`predict_source`).
     """
     common = dict(image_size=model_cfg.image_size, worker_count=cfg.data.worker_count,
-                  truck=needs_arms(model_cfg))
+                  truck=needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
     train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed,
                             shard_index=jax.process_index(), shard_count=jax.process_count(), **common)
     val_src = GrainSource(cfg.data.root, cfg.data.val_split, cfg.batch_size, train=False, **common)

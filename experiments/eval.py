@@ -54,7 +54,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     mesh = tr.make_mesh()
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
     source = data.GrainSource(cfg.data.root, split, cfg.batch_size, model_cfg.image_size, train=False,
-                              truck=dcap.needs_arms(model_cfg))
+                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
     pred = tr.predict_source(params, model_cfg, source, mesh, max_batches)
     # Static calibration is single-shot per trailer type (a workshop calibrates each trailer once), as
     # in experiments.pose_table, so both tables hold the same static row.

@@ -58,7 +58,7 @@ def dcap_predictions(run_dir: str, split: runner.Split, step: int | str = "lates
     mesh = tr.make_mesh()
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
     source = data.GrainSource(split.root, split.name, cfg.batch_size, model_cfg.image_size, train=False,
-                              truck=dcap.needs_arms(model_cfg))
+                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
     pred = tr.predict_source(params, model_cfg, source, mesh)
     names = np.asarray(split.index.scene_names, dtype=object)[pred["scene_index"]]
     at = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(names, pred["frame_index"]))}

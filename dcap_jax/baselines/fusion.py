@@ -200,15 +200,22 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
     The covariance update is Joseph's form at the last linearization, as in
     :func:`kalman.extended_kalman_filter`.
     """
-    xi = x
-    for _ in range(iterations):
+    def relinearize(_, carry):
+        xi = carry[0]
         y = residual(xi)
         H = -jax.jacfwd(residual)(xi)
         y_lin = jnp.where(jnp.isfinite(y), y, 0.0) - H @ (x - xi)
         S = H @ P @ H.T + R
         S = 0.5 * (S + S.T)
         K = jnp.linalg.solve(S, H @ P).T
-        xi = x + K @ y_lin
+        return x + K @ y_lin, y_lin, H, S, K
+
+    # A loop, not unrolled: the scene's scan holds one copy of each source's update (the unrolled
+    # iterations tripled the program and its compile time).
+    k, n = jax.eval_shape(residual, x).shape[0], x.shape[0]
+    zeros = (jnp.zeros((k,), x.dtype), jnp.zeros((k, n), x.dtype), jnp.eye(k, dtype=x.dtype),
+             jnp.zeros((n, k), x.dtype))
+    xi, y_lin, H, S, K = jax.lax.fori_loop(0, iterations, relinearize, (x,) + zeros)
     nis = y_lin @ jnp.linalg.solve(S, y_lin)
     ok = valid & jnp.isfinite(nis) & (nis <= gate)
     IKH = jnp.eye(x.shape[0], dtype=x.dtype) - K @ H

@@ -187,3 +187,41 @@ def load_frame_index(root: str, version: str | None = None, check: bool = True) 
         maneuver_names=maneuver_names,
         town=np.asarray(towns, dtype=object),
     )
+
+
+EGO_MOTION_SOURCES = ("poses", "odometry")
+
+
+def odometry_ego_motion(root: str, index: FrameIndex, version: str | None = None) -> np.ndarray:
+    """``(N, 3)`` float64 ``(dx, dy, dyaw)`` from frame i-1 to i, dead-reckoned from the tractor's
+    wheel odometry and gyro (``gnss_imu`` records of unit ``tractor``: ``wheel_speed``, ``gyro[2]``).
+
+    The noisy counterpart of :attr:`FrameIndex.prev_ego_motion` (differences of the export's true
+    ``ego_pose``), and the same source the hitch-kinematics baseline integrates: speed and yaw rate
+    are interpolated linearly between the two frames, the displacement taken along the interval's
+    midpoint heading. Zeros for a scene's first frame. Raises ValueError naming the first sample
+    without a tractor reading.
+    """
+    tables = load_tables(root, version, check=False)
+    odo = {r["sample_token"]: r for r in tables.get("gnss_imu", [])
+           if r["unit"] == "tractor" and "wheel_speed" in r and "gyro" in r}
+    by_tok = {r["token"]: r for r in tables["sample"]}
+    v, w = [], []
+    for scene in tables["scene"]:
+        tok = scene["first_sample_token"]
+        while tok:
+            if tok not in odo:
+                raise ValueError(f"{root}: sample {tok} of {scene['name']} has no tractor gnss_imu record with "
+                                 "wheel_speed and gyro (an export older than generator v4?); use ego poses instead")
+            v.append(float(odo[tok]["wheel_speed"]))
+            w.append(float(odo[tok]["gyro"][2]))
+            tok = by_tok[tok]["next"]
+    v, w = np.asarray(v), np.asarray(w)
+    if v.shape[0] != len(index):
+        raise ValueError(f"{root}: {v.shape[0]} samples with odometry for {len(index)} indexed frames")
+    first = index.frame_index == 0
+    prev = np.concatenate([[0], np.arange(len(index) - 1)])
+    dt = np.where(first, 0.0, (index.timestamp - index.timestamp[prev]) * 1e-6)
+    dist = 0.5 * (v + v[prev]) * dt
+    dyaw = 0.5 * (w + w[prev]) * dt
+    return np.stack([dist * np.cos(0.5 * dyaw), dist * np.sin(0.5 * dyaw), dyaw], -1)

@@ -197,6 +197,31 @@ def test_kinematic_baselines_read_the_exported_wheel_speed(splits):
         np.testing.assert_allclose(s.yaw_rate_true, 0.06 + 0.05 * i, rtol=1e-3)
 
 
+def test_odometry_ego_motion_is_the_noisy_counterpart_of_the_poses(export_root):
+    """dCAP's ego motion from the tractor's wheel speed and gyro (the baselines' odometry) follows
+    the true ego-pose differences within the odometry's noise, is zero at each scene's start, and
+    reaches the samples (CTA input and kinematic prior) when asked for."""
+    from dcap_jax import data
+    from dcap_jax.stt4at import reader
+
+    root, _ = export_root
+    index = reader.load_frame_index(root, check=False)
+    odo, truth = reader.odometry_ego_motion(root, index), index.prev_ego_motion
+    first = index.frame_index == 0
+    np.testing.assert_array_equal(odo[first], 0.0)
+    # 5 m/s for 0.1 s with a 1 % scale and 0.05 m/s noise; the gyro's bias is a few mrad/s.
+    np.testing.assert_allclose(odo[~first, 0], truth[~first, 0], atol=0.06)
+    np.testing.assert_allclose(odo[~first, 2], truth[~first, 2], atol=3e-3)
+    assert np.abs(odo[~first] - truth[~first]).max() > 1e-4  # noisy, not the poses again
+    poses = data.make_source(root, "val", (16, 32), truck=True)
+    noisy = data.make_source(root, "val", (16, 32), truck=True, ego_motion="odometry")
+    row = int(np.flatnonzero(index.frame_index[poses._rows] == 5)[0])
+    np.testing.assert_allclose(noisy[row]["ego_motion"][-1], odo[poses._rows[row]], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(noisy[row]["kin"], poses[row]["kin"])
+    with pytest.raises(ValueError, match="ego_motion must be one of"):
+        data.make_source(root, "val", (16, 32), ego_motion="gnss")
+
+
 def test_missing_sensors_are_named(tmp_path):
     root = str(tmp_path / "no_gnss")
     _write_export(root, with_gnss=False)
