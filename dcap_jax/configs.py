@@ -35,6 +35,9 @@ class OptimConfig:
 class LossConfig:
     w_trans: float = 1.0
     w_rot: float = 1.0
+    # Laplace NLL of the predicted error scales (model.uncertainty=True needs w_nll > 0; 0 is the paper);
+    # whether it also trains the pose is model.uncertainty_joint.
+    w_nll: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +98,11 @@ class TrainConfig:
             (self.optim.grad_clip_norm >= 0, f"optim.grad_clip_norm must be >= 0, got {self.optim.grad_clip_norm}"),
             (self.loss.w_trans >= 0 and self.loss.w_rot >= 0 and self.loss.w_trans + self.loss.w_rot > 0,
              f"loss weights must be >= 0 and not both 0, got {self.loss}"),
+            (self.loss.w_nll >= 0, f"loss.w_nll must be >= 0, got {self.loss.w_nll}"),
+            ((self.loss.w_nll > 0) == bool(self.model.get("uncertainty", False)),
+             "model.uncertainty=true and loss.w_nll > 0 go together (an untrained scale head, or an NLL "
+             f"without scales); got model.uncertainty={self.model.get('uncertainty', False)}, "
+             f"loss.w_nll={self.loss.w_nll}"),
         ]
         for ok, msg in checks:
             if not ok:

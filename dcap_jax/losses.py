@@ -8,6 +8,12 @@
   canonical ``w >= 0`` form flips).
 * Every refinement iteration is supervised with equal weight (the paper does not state
   VGGT's geometric decay), and the result is the mean over iterations.
+
+Beyond the paper (``DCAPConfig.uncertainty``): ``w_nll`` adds the Laplace negative log-likelihood
+of the final pose's 6-D error (:func:`pose_error6`) under the predicted scales ``b`` (
+:func:`laplace_nll`), so the scale head learns ``b_i = E|e_i|`` given the input; with
+``nll_pose_grad=False`` (``DCAPConfig.uncertainty_joint=False``) the error is gradient-stopped in the
+NLL and the pose learns from the L1 terms alone.
 """
 
 from __future__ import annotations
@@ -25,16 +31,45 @@ def quat_l1(q_pred: jax.Array, q_true: jax.Array) -> jax.Array:
     return jnp.minimum(plus, minus)
 
 
+def pose_error6(pose_enc: jax.Array, target_enc: jax.Array) -> jax.Array:
+    """``[t_pred - t_true, log(R_true^T R_pred)]`` ``(..., 6)`` of pose encodings ``(..., 7)`` x2.
+
+    The translation error in CAM_FRONT axes (m) and the rotation vector of the predicted rotation
+    relative to the true one, in CAM_BACK axes (rad): exactly
+    ``dcap_jax.baselines.fusion.pose_residual(T_pred, T_true)``, the dCAP measurement noise of the
+    fusion estimator. Sign-invariant in both quaternions.
+    """
+    q_err = geometry.quat_mul(geometry.quat_conj(target_enc[..., 3:]), pose_enc[..., 3:])
+    # q and -q are one rotation: take the short way round (w >= 0) so the angle stays in [0, pi].
+    q_err = jnp.where(q_err[..., :1] < 0, -q_err, q_err)
+    return jnp.concatenate([pose_enc[..., :3] - target_enc[..., :3], geometry.quat_to_axis_angle(q_err)], -1)
+
+
+def laplace_nll(error: jax.Array, log_scale: jax.Array) -> jax.Array:
+    """Laplace negative log-likelihood ``|e| / b + log b`` (the constant ``log 2`` dropped), per element.
+
+    ``error`` and ``log_scale`` broadcast. For a fixed set of errors the mean over them is
+    minimal at ``b = mean |e|``: the predicted scale is the expected absolute error.
+    """
+    return jnp.abs(error) * jnp.exp(-log_scale) + log_scale
+
+
 def pose_loss(
     pose_enc: jax.Array,
     T_target: jax.Array,
     w_trans: float = 1.0,
     w_rot: float = 1.0,
+    log_scale: jax.Array | None = None,
+    w_nll: float = 0.0,
+    nll_pose_grad: bool = True,
 ) -> tuple[jax.Array, dict]:
-    """``pose_enc (B, I, 7)`` (one pose per refinement iteration), ``T_target (B, 4, 4)``.
+    """``pose_enc (B, I, 7)`` (one pose per refinement iteration), ``T_target (B, 4, 4)``;
+    ``log_scale (B, 6)`` the predicted log Laplace scales of the final pose's error (needed when
+    ``w_nll > 0``).
 
     Returns ``(loss, aux)`` with aux ``loss_trans`` and ``loss_rot`` (of the final iteration, for
-    logging) and ``loss_trans_iters`` / ``loss_rot_iters`` ``(I,)``.
+    logging) and ``loss_trans_iters`` / ``loss_rot_iters`` ``(I,)``; with the NLL also
+    ``loss_nll`` (mean over batch and the 6 components).
     """
     if pose_enc.ndim != 3 or pose_enc.shape[-1] != 7:
         raise ValueError(f"pose_enc must be (B, I, 7), got {pose_enc.shape}")
@@ -52,4 +87,13 @@ def pose_loss(
         "loss_trans_iters": trans_iters,
         "loss_rot_iters": rot_iters,
     }
+    if w_nll:
+        if log_scale is None or log_scale.shape != (pose_enc.shape[0], 6):
+            raise ValueError(f"w_nll > 0 needs log_scale ({pose_enc.shape[0]}, 6), got "
+                             f"{None if log_scale is None else log_scale.shape}")
+        err = pose_error6(pose_enc[:, -1], target[:, 0])
+        err = err if nll_pose_grad else jax.lax.stop_gradient(err)
+        nll = laplace_nll(err, log_scale.astype(jnp.float32)).mean()
+        loss = loss + w_nll * nll
+        aux["loss_nll"] = nll
     return loss, aux

@@ -136,3 +136,75 @@ def scale_align(T_pred_front_cams, T_gt_front_rear, rear_index: int = 0, min_nor
 def _inv_translation(T: np.ndarray) -> np.ndarray:
     """Translation of ``inv(T)`` for rigid ``(N, 4, 4)``: ``-Rᵀ t``."""
     return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
+
+
+# ------------------------------------------------------------------------------------------------
+# Predicted uncertainty: the 6-D pose error, Laplace regions and their coverage
+
+ERROR6_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
+"""Components of :func:`pose_error6` (translation in CAM_FRONT axes, rotation vector in CAM_BACK axes)."""
+
+
+def pose_error6(T_pred, T_gt) -> np.ndarray:
+    """``[t_pred - t_gt, log(R_gt^T R_pred)]`` ``(N, 6)`` float64 of ``(N, 4, 4)`` poses: the error whose
+    per-component Laplace scales dCAP's uncertainty head predicts (:func:`dcap_jax.losses.pose_error6`,
+    :func:`dcap_jax.baselines.fusion.pose_residual`)."""
+    from scipy.spatial.transform import Rotation
+
+    T_pred, T_gt = np.asarray(T_pred, np.float64), np.asarray(T_gt, np.float64)
+    if T_pred.shape != T_gt.shape or T_pred.ndim != 3 or T_pred.shape[-2:] != (4, 4):
+        raise ValueError(f"T_pred and T_gt must both be (N, 4, 4), got {T_pred.shape} and {T_gt.shape}")
+    R_rel = np.swapaxes(T_gt[:, :3, :3], -1, -2) @ T_pred[:, :3, :3]
+    return np.concatenate([T_pred[:, :3, 3] - T_gt[:, :3, 3], Rotation.from_matrix(R_rel).as_rotvec()], -1)
+
+
+def laplace_radius(scale, level: float) -> np.ndarray:
+    """Half-width of the central ``level`` interval of a Laplace(0, ``scale``): ``-scale log(1 - level)``."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    return -np.asarray(scale, np.float64) * np.log1p(-level)
+
+
+def laplace_norm_radius(scale, level: float, samples: int = 4096, seed: int = 0) -> np.ndarray:
+    """Radius ``r (N,)`` with ``P(‖e‖ <= r) = level`` for ``e`` of independent Laplace components of
+    scales ``scale (N, k)``. No closed form: Monte Carlo with one fixed set of standard Laplace
+    draws for every frame (the radius is then a smooth, monotone function of the scales)."""
+    scale = np.asarray(scale, np.float64)
+    u = np.random.default_rng(seed).laplace(size=(samples, scale.shape[-1]))
+    norms = np.linalg.norm(scale[:, None, :] * u[None], axis=-1)  # (N, samples)
+    return np.quantile(norms, level, axis=-1)
+
+
+def fit_temperature(error, scale) -> float:
+    """The one factor ``tau`` on every predicted scale that minimises the Laplace NLL of ``error``:
+    ``tau = mean(|e| / b)`` (closed form). ``error`` and ``scale`` of equal shape. Fit it on
+    validation frames only."""
+    error, scale = np.asarray(error, np.float64), np.asarray(scale, np.float64)
+    if error.shape != scale.shape:
+        raise ValueError(f"error and scale must have one shape, got {error.shape} and {scale.shape}")
+    return float(np.mean(np.abs(error) / scale))
+
+
+def laplace_coverage(error, scale, levels: Sequence[float] = (0.68, 0.95)) -> dict[str, dict[str, float]]:
+    """Share of frames inside the predicted regions, per component and for the translation and
+    rotation norms. ``error (N, 6)`` (:func:`pose_error6`), ``scale (N, 6)`` Laplace scales.
+
+    Component ``i``: ``|e_i| <= laplace_radius(b_i, p)`` (the central interval). ``t_norm`` /
+    ``r_norm``: ``‖e_t‖ <= laplace_norm_radius(b_t, p)``, the ball holding ``p`` of the predicted
+    3-D distribution. Returns ``{name: {"in68": share, "in95": share, "mean_scale": mean b}}``
+    (norms: mean radius of the first level).
+    """
+    error, scale = np.asarray(error, np.float64), np.asarray(scale, np.float64)
+    if error.ndim != 2 or error.shape[1] != 6 or scale.shape != error.shape:
+        raise ValueError(f"error and scale must both be (N, 6), got {error.shape} and {scale.shape}")
+    out = {}
+    for i, name in enumerate(ERROR6_NAMES):
+        out[name] = {f"in{round(100 * p)}": float(np.mean(np.abs(error[:, i]) <= laplace_radius(scale[:, i], p)))
+                     for p in levels}
+        out[name]["mean_scale"] = float(np.mean(scale[:, i]))
+    for name, sl in (("t_norm", slice(0, 3)), ("r_norm", slice(3, 6))):
+        norm = np.linalg.norm(error[:, sl], axis=-1)
+        radii = {p: laplace_norm_radius(scale[:, sl], p) for p in levels}
+        out[name] = {f"in{round(100 * p)}": float(np.mean(norm <= radii[p])) for p in levels}
+        out[name]["mean_scale"] = float(np.mean(radii[levels[0]]))
+    return out

@@ -60,8 +60,9 @@ METRICS_FILE = "metrics.jsonl"
 TB_DIR = "tb"
 BATCH_KEYS = ("images", "ego_motion", "history_valid", "T_front_rear")
 """Batch fields the step functions read; other fields stay on the host."""
-OPTIONAL_KEYS = ("arms", "kin")
-"""Batch fields the step functions read where the source provides them (hitch head, kinematic prior)."""
+OPTIONAL_KEYS = ("arms", "kin", "camera_mask")
+"""Batch fields the step functions read where the source provides them (hitch head, kinematic prior,
+cameras a health check masked out)."""
 
 
 def _device_keys(batch: dict) -> list[str]:
@@ -73,8 +74,10 @@ def _device_keys(batch: dict) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 
-def _pose_loss(pose_enc: jax.Array, T_target: jax.Array, loss_cfg: LossConfig):
-    return losses.pose_loss(pose_enc, T_target, w_trans=loss_cfg.w_trans, w_rot=loss_cfg.w_rot)
+def _pose_loss(out: dict, T_target: jax.Array, loss_cfg: LossConfig, model_cfg: dcap.DCAPConfig):
+    return losses.pose_loss(out["pose_enc"], T_target, w_trans=loss_cfg.w_trans, w_rot=loss_cfg.w_rot,
+                            log_scale=out.get("log_scale"), w_nll=loss_cfg.w_nll,
+                            nll_pose_grad=model_cfg.uncertainty_joint)
 
 
 def pose_batch_errors(T_pred: jax.Array, T_gt: jax.Array) -> dict[str, jax.Array]:
@@ -120,7 +123,7 @@ def train_step(state: TrainState, batch: dict, key: jax.Array) -> tuple[TrainSta
         # stop_gradient on frozen leaves lets XLA drop their backward pass entirely.
         params = jax.tree.map(lambda p, m: p if m else jax.lax.stop_gradient(p), params, mask)
         out = model.apply(params, images, ego, valid, **extra, rngs={"dropout": key})
-        loss, aux = _pose_loss(out["pose_enc"], T_target, spec.loss)
+        loss, aux = _pose_loss(out, T_target, spec.loss, spec.model)
         return loss, (aux, out["pose_enc"])
 
     (loss, (aux, pose_enc)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -138,11 +141,13 @@ def train_step(state: TrainState, batch: dict, key: jax.Array) -> tuple[TrainSta
     return state.replace(params=params, opt_state=opt_state, step=state.step + 1), logs
 
 
-def predict_step(params: Any, batch: dict, model_cfg: Any) -> jax.Array:
-    """``T_front_rear`` predicted for the last frame of each sample: ``-> (B, 4, 4)``."""
+def predict_step(params: Any, batch: dict, model_cfg: Any) -> dict[str, jax.Array]:
+    """Predictions for the last frame of each sample: ``{"T_pred": (B, 4, 4)}``, plus
+    ``"log_scale" (B, 6)`` (the predicted Laplace scales of the pose error) with ``model_cfg.uncertainty``."""
     images, ego, valid = model_inputs(batch)
     out = dcap.DCAP(model_cfg).apply(params, images, ego, valid, **extra_inputs(batch))
-    return geo.encoding_to_pose(out["pose_enc"][:, -1])
+    return {"T_pred": geo.encoding_to_pose(out["pose_enc"][:, -1]),
+            **({"log_scale": out["log_scale"]} if "log_scale" in out else {})}
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,7 +185,8 @@ _predict_jit = jax.jit(predict_step, static_argnames="model_cfg")
 def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh, max_batches: int = 0) -> dict:
     """Run the model over a source; returns host arrays over its N frames.
 
-    ``{"T_pred": (N, 4, 4), "T_gt": (N, 4, 4), "articulation": (N,), "maneuver": (N,), ...}``;
+    ``{"T_pred": (N, 4, 4), "T_gt": (N, 4, 4), "articulation": (N,), "maneuver": (N,), ...}`` (and
+    ``"log_scale" (N, 6)`` with ``model_cfg.uncertainty``); batches may carry ``camera_mask (B, S)``;
     the target is the last frame of each sample. Every process must read the whole source (the
     devices split each batch); batches whose size is not a multiple of the device count are
     padded and the padding dropped.
@@ -194,9 +200,9 @@ def predict_source(params: Any, model_cfg: Any, source: BatchSource, mesh: Mesh,
         n = len(batch["images"])
         pad = (-n) % n_dev
         padded = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v for k, v in batch.items()}
-        T_pred = _predict_jit(params, shard_batch(padded, mesh, whole=True), model_cfg)
-        T_pred = np.asarray(multihost_utils.process_allgather(T_pred, tiled=True))[:n]
-        out.setdefault("T_pred", []).append(T_pred)
+        pred = _predict_jit(params, shard_batch(padded, mesh, whole=True), model_cfg)
+        for key, value in pred.items():
+            out.setdefault(key, []).append(np.asarray(multihost_utils.process_allgather(value, tiled=True))[:n])
         out.setdefault("T_gt", []).append(np.asarray(batch["T_front_rear"])[:, -1])
         for key in ("articulation", "maneuver", "scene_index", "frame_index"):
             if key in batch:

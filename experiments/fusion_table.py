@@ -7,8 +7,10 @@ export, built under ``--faults`` on first use, seeded by ``--seed``), rows: Stat
 GNSS-IMU + hitch constraint, Hitch kinematics (odometry), Hitch kinematics + GNSS bearing, and the
 fused estimator (:mod:`dcap_jax.baselines.fusion`, tuned on the clean training split) from
 odometry + GNSS. With ``--dcap DIR`` (dCAP predictions with a covariance, :func:`save_dcap`;
-issue 15 item 1 makes them) two more: dCAP alone, and the fused estimator with dCAP's poses, their
-covariance scaled by the camera-health weight (:func:`fusion.dcap_covariance_weight`).
+:mod:`experiments.calibration_table` writes them from a run with the uncertainty head) three more:
+dCAP alone, the fused estimator with dCAP's poses (odometry + GNSS + dCAP), and the same with both
+GNSS units ignored over the whole clip (odometry + dCAP); dCAP's covariance is scaled by the
+camera-health weight (:func:`fusion.dcap_covariance_weight`).
 
 The truck geometry and the static calibration come from the clean training split (a workshop
 measures the truck once; the faults are on the evaluated split only). The wheel speed is the
@@ -42,7 +44,8 @@ FUSED = "Fused (odometry + GNSS)"
 DCAP = "dCAP alone"
 FUSED_ALL = "Fused (odometry + GNSS + dCAP)"
 ROWS = (runner.STATIC, runner.GNSS_HITCH, runner.KINEMATICS, runner.KINEMATICS_GNSS, FUSED)
-DCAP_ROWS = (DCAP, FUSED_ALL)
+GNSS_OUT = "GNSS out: odometry + dCAP"
+DCAP_ROWS = (DCAP, FUSED_ALL, GNSS_OUT)
 log = logging.getLogger(__name__)
 
 
@@ -126,7 +129,7 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
     """
     rows = ROWS + (DCAP_ROWS if dcap is not None else ())
     pred = {k: [] for k in rows}
-    diag = {"held": [], "rejected": [], "cov": [], "scale": []}
+    diag = {"held": [], "rejected": [], "cov": [], "scale": [], "cov_dcap": [], "rejected_dcap": []}
     off = 0
     for s in sp.scenes:
         base = runner.scene_baselines(s, T_static[s.trailer_type])
@@ -140,9 +143,14 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             weight = np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None else 1.0
             cov = dcap[1][sl] * np.reshape(weight, (-1, 1, 1))
             pred[DCAP].append(dcap[0][sl])
-            full = fusion.fuse_jit(**inputs, noise=noise, dcap_pose=jnp.asarray(dcap[0][sl], jnp.float32),
-                                   dcap_cov=jnp.asarray(cov, jnp.float32), dt=s.dt)
+            with_dcap = dict(inputs, noise=noise, dcap_pose=jnp.asarray(dcap[0][sl], jnp.float32),
+                             dcap_cov=jnp.asarray(cov, jnp.float32), dt=s.dt)
+            full = fusion.fuse_jit(**with_dcap)
             pred[FUSED_ALL].append(np.asarray(full.T_front_rear, np.float64))
+            diag["cov_dcap"].append(np.asarray(full.cov_front_rear, np.float64))
+            diag["rejected_dcap"].append(np.asarray(full.rejected[:, 2]))
+            no_gnss = fusion.fuse_jit(**{**with_dcap, "tractor": None, "trailer": None})
+            pred[GNSS_OUT].append(np.asarray(no_gnss.T_front_rear, np.float64))
         off += len(s.rows)
         diag["held"].append(np.asarray(out.held))
         diag["rejected"].append(np.asarray(out.rejected))
@@ -150,7 +158,7 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
         diag["scale"].append(np.asarray(out.x[-1:, fusion.SCALE]))
     pred = {k: np.concatenate(v) for k, v in pred.items()}
     valid = {k: np.all(np.isfinite(v.reshape(len(v), -1)), -1) for k, v in pred.items()}
-    return pred, valid, {k: np.concatenate(v) for k, v in diag.items()}
+    return pred, valid, {k: np.concatenate(v) for k, v in diag.items() if v}
 
 
 def score(pred: dict, valid: dict, gt: np.ndarray) -> dict[str, dict]:
@@ -242,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dcap", default=None,
                    help="folder of dCAP predictions (save_dcap): <scenario>.npz, else clean.npz for the "
                         "scenarios that leave the images alone; adds the dCAP rows")
+    p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
+    p.add_argument("--table-id", default="fusion_dcap_default_test")
+    p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     t0 = time.time()
@@ -271,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
                  "fused_rejected": dict(zip(("gnss_tractor", "gnss_trailer", "dcap"),
                                             diag["rejected"].sum(0).tolist())),
                  "fused_coverage": coverage(pred[FUSED], diag["cov"], gt)}
+        if dcap is not None:
+            entry["fused_dcap_coverage"] = coverage(pred[FUSED_ALL], diag["cov_dcap"], gt)
+            entry["dcap_rejected"] = int(diag["rejected_dcap"].sum())
         manifest = faults.load_manifest(root)
         entry["gnss_gate"] = planted_rejections(sp, diag["rejected"][:, :2], manifest)
         if scenario == "odometry_scale":
@@ -295,8 +309,28 @@ def main(argv: list[str] | None = None) -> int:
         with open(tmp, "w") as f:
             f.write(text)
         os.replace(tmp, os.path.join(args.out, name))
+    if args.record:
+        record_rows(args, results)
     sys.stdout.write("\n".join(header + md) + "\n")
     return 0
+
+
+def record_rows(args: argparse.Namespace, results: dict) -> None:
+    """Every scenario's rows (``"<scenario> / <method>"``) as one table of ``args.record``."""
+    from experiments import results_doc
+
+    rows = {f"{scen} / {k}": v for scen, e in results.items() for k, v in e["rows"].items()}
+    notes = [f"{scen}: fused with dCAP, {e['dcap_rejected']} dCAP frames gated out; translation errors inside the "
+             f"fused 68 % / 95 % intervals {e['fused_dcap_coverage']['in68']:.2f} / "
+             f"{e['fused_dcap_coverage']['in95']:.2f}" for scen, e in results.items() if "fused_dcap_coverage" in e]
+    command = "python -m experiments.fusion_table " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+        if v is not None and k not in ("record", "table_id", "date", "scenarios"))
+    table = results_doc.make_table(
+        args.table_id, f"Fusion with dCAP's predicted covariance per fault (issue 15), {args.split} split",
+        rows, split=args.split, data=f"{args.data} (+ seeded faulted copies under {args.faults})", command=command,
+        date=args.date, notes=notes)
+    results_doc.record(args.record, table)
 
 
 if __name__ == "__main__":

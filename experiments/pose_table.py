@@ -45,6 +45,37 @@ def dcap_predictions(run_dir: str, split: runner.Split, step: int | str = "lates
     The latest checkpoint, not the best: "best" is chosen by validation ΔT, and scoring it on that
     same validation split would flatter every dCAP row.
     """
+    out = dcap_outputs(run_dir, split, step)
+    return out["name"], out["T_pred"]
+
+
+class _MaskedSource:
+    """A batch source whose batches get ``camera_mask (B, 6)`` from a per-frame table, the masked
+    cameras' images blacked out (what training's camera dropout feeds the model)."""
+
+    def __init__(self, source, mask_of):
+        self.source, self._mask_of = source, mask_of
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.source.steps_per_epoch
+
+    def epoch(self, epoch: int, start: int = 0):
+        for batch in self.source.epoch(epoch, start):
+            mask = np.stack([self._mask_of(int(s), int(f)) for s, f in zip(batch["scene_index"], batch["frame_index"])])
+            images = np.where(mask[:, None, :, None, None, None], batch["images"], 0).astype(batch["images"].dtype)
+            yield {**batch, "images": images, "camera_mask": mask}
+
+
+def dcap_outputs(run_dir: str, split: runner.Split, step: int | str = "latest",
+                 camera_ok: np.ndarray | None = None) -> dict:
+    """A run's outputs on ``split`` in split order: ``{"name", "T_pred" (N, 4, 4), "log_scale" (N, 6)
+    or None}`` (scales only from a run with ``model.uncertainty``).
+
+    ``camera_ok (N, 6)`` bool in split order (e.g. :func:`experiments.fusion_table.camera_ok`, the
+    camera health check): cameras marked False are masked out of the model's input, as camera
+    dropout does in training. The latest checkpoint, as :func:`dcap_predictions`.
+    """
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
@@ -59,13 +90,22 @@ def dcap_predictions(run_dir: str, split: runner.Split, step: int | str = "lates
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
     source = data.GrainSource(split.root, split.name, cfg.batch_size, model_cfg.image_size, train=False,
                               truck=dcap.needs_arms(model_cfg))
+    names = np.asarray(source.source.scene_names, dtype=object)
+    if camera_ok is not None:
+        camera_ok = np.asarray(camera_ok, bool)
+        if camera_ok.shape != (len(split.rows), 6):
+            raise ValueError(f"camera_ok must be ({len(split.rows)}, 6) in split order, got {camera_ok.shape}")
+        row_of = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(split.scene_name, split.frame_index))}
+        source = _MaskedSource(source, lambda s, f: camera_ok[row_of[(str(names[s]), f)]])
     pred = tr.predict_source(params, model_cfg, source, mesh)
-    names = np.asarray(split.index.scene_names, dtype=object)[pred["scene_index"]]
-    at = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(names, pred["frame_index"]))}
+    at = {(str(s), int(f)): i for i, (s, f) in enumerate(zip(names[pred["scene_index"]], pred["frame_index"]))}
     order = [at.get((str(s), int(f))) for s, f in zip(split.scene_name, split.frame_index)]
     if any(i is None for i in order):
         raise ValueError(f"{run_dir}: predictions do not cover every frame of split {split.name!r}")
-    return variant_name(model_cfg), np.asarray(pred["T_pred"], np.float64)[np.asarray(order)]
+    order = np.asarray(order)
+    scales = pred.get("log_scale")
+    return {"name": variant_name(model_cfg), "T_pred": np.asarray(pred["T_pred"], np.float64)[order],
+            "log_scale": None if scales is None else np.asarray(scales, np.float64)[order]}
 
 
 def collect(data: str, split: str = "val", runs: list[str] | None = None, normalized: dict[str, str] | None = None,

@@ -44,6 +44,8 @@ def load(path: str | os.PathLike) -> dict:
     except json.JSONDecodeError as e:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
     validate(results, str(path))
+    if "calibration_tables" in results:
+        validate_calibration(results["calibration_tables"], str(path))
     return results
 
 
@@ -113,6 +115,65 @@ def record(path: str | os.PathLike, table: dict) -> None:
     save(path, upsert(load(path), table))
 
 
+CALIBRATION_KEYS = ("id", "title", "split", "data", "command", "machine", "date", "temperature", "rows")
+CALIBRATION_ROW_KEYS = ("method", "scenario", "component", "in68", "in95", "mean_scale")
+
+
+def validate_calibration(tables: Any, what: str = "results") -> None:
+    """``calibration_tables``: coverage of predicted uncertainty regions (rows of
+    ``CALIBRATION_ROW_KEYS``, shares in [0, 1])."""
+    if not isinstance(tables, list):
+        raise ValueError(f"{what}: 'calibration_tables' must be a list")
+    for t in tables:
+        missing = [k for k in CALIBRATION_KEYS if k not in t]
+        if missing:
+            raise ValueError(f"{what}: calibration table {t.get('id')!r} lacks {missing}")
+        for r in t["rows"]:
+            lacks = [k for k in CALIBRATION_ROW_KEYS if k not in r]
+            if lacks:
+                raise ValueError(f"{what}: calibration table {t['id']!r}: a row lacks {lacks}")
+            if not all(_finite(r[k]) and 0.0 <= r[k] <= 1.0 for k in ("in68", "in95")):
+                raise ValueError(f"{what}: calibration table {t['id']!r}, {r['method']} / {r['scenario']} / "
+                                 f"{r['component']}: shares must lie in [0, 1]")
+
+
+def make_calibration_table(table_id: str, title: str, rows: Sequence[Mapping[str, Any]], *, split: str, data: str,
+                           command: str, date: str, temperature: float, machine: str = MACHINE,
+                           notes: Sequence[str] = ()) -> dict:
+    """A ``calibration_tables`` record; ``rows``: dicts with ``CALIBRATION_ROW_KEYS``."""
+    table = {"id": table_id, "title": title, "split": split, "data": data, "command": command, "machine": machine,
+             "date": date, "temperature": float(temperature),
+             "rows": [{k: (float(r[k]) if k in ("in68", "in95", "mean_scale") else str(r[k]))
+                       for k in CALIBRATION_ROW_KEYS} for r in rows], "notes": list(notes)}
+    validate_calibration([table], table_id)
+    return table
+
+
+def record_calibration(path: str | os.PathLike, table: dict) -> None:
+    """Insert or replace one calibration table in the results file at ``path``."""
+    results = load(path)
+    tables = results.get("calibration_tables", [])
+    at = next((k for k, t in enumerate(tables) if t["id"] == table["id"]), len(tables))
+    tables = [t for t in tables if t["id"] != table["id"]]
+    tables.insert(at, table)
+    save(path, {**results, "calibration_tables": tables})
+
+
+def render_calibration(table: Mapping[str, Any]) -> str:
+    """The markdown of one calibration table (shares inside the nominal 68 % / 95 % regions)."""
+    lines = [f"**{table['title']}** (split `{table['split']}` of `{table['data']}`)", "",
+             "| Scales | Scenario | Component | inside 68 % | inside 95 % | mean scale |",
+             "|---|---|---|---:|---:|---:|"]
+    lines += [f"| {r['method']} | {r['scenario']} | {r['component']} | {r['in68']:.3f} | {r['in95']:.3f} | "
+              f"{r['mean_scale']:.4f} |" for r in table["rows"]]
+    lines += ["", "Components: tx, ty, tz translation error in CAM_FRONT axes (m), rx, ry, rz the rotation "
+              "vector of the error in CAM_BACK axes (rad); mean scale: the mean predicted Laplace scale "
+              "(norms: the mean 68 % radius).", ""]
+    lines += [f"- {note}" for note in table.get("notes", [])]
+    lines.append(f"- Produced by `{table['command']}` on the {table['machine']}, {table['date']}.")
+    return "\n".join(lines)
+
+
 def render_table(table: Mapping[str, Any]) -> str:
     """The markdown of one table: its title line, the pose table (with the axes caption), the
     frame counts, the split and provenance."""
@@ -137,13 +198,15 @@ def update_markdown(text: str, results: Mapping[str, Any]) -> str:
 
     Raises ValueError for a block whose table is not in ``results``.
     """
-    by_id = {t["id"]: t for t in results["tables"]}
+    by_id = {t["id"]: render_table for t in results["tables"]}
+    by_id.update({t["id"]: render_calibration for t in results.get("calibration_tables", [])})
+    tables = {t["id"]: t for t in [*results["tables"], *results.get("calibration_tables", [])]}
 
     def block(m: re.Match) -> str:
         tid = m.group("id")
         if tid not in by_id:
             raise ValueError(f"the markdown has a block for table {tid!r}, which results.json does not hold")
-        return f"<!-- results:{tid} -->\n{render_table(by_id[tid])}\n<!-- /results:{tid} -->"
+        return f"<!-- results:{tid} -->\n{by_id[tid](tables[tid])}\n<!-- /results:{tid} -->"
 
     return _BLOCK.sub(block, text)
 

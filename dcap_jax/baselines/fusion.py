@@ -268,6 +268,18 @@ def _unit_measurement(unit: GnssImu | None, T: int, dtype) -> tuple[jax.Array, j
     return z, jnp.all(jnp.isfinite(z), -1)
 
 
+def laplace_variance(log_scale: jax.Array, temperature: float = 1.0) -> jax.Array:
+    """Variances ``(..., 6)`` for :func:`fuse`'s ``dcap_cov`` from dCAP's predicted log Laplace scales
+    ``(..., 6)`` (``DCAPConfig.uncertainty``, same component order as :func:`pose_residual`).
+
+    A Laplace(0, b) error has variance ``2 b^2``; ``temperature`` multiplies every scale (fitted on
+    validation frames, :func:`dcap_jax.metrics.fit_temperature`). The EKF treats the components
+    as independent Gaussians of that variance: the second moment is matched, and the
+    Mahalanobis gate is what guards against the heavier Laplace tails.
+    """
+    return 2.0 * (temperature * jnp.exp(jnp.asarray(log_scale))) ** 2
+
+
 def _as_cov6(cov: jax.Array) -> jax.Array:
     return jax.vmap(jnp.diag)(cov) if cov.ndim == 2 else cov
 

@@ -63,6 +63,15 @@ class DCAPConfig:
     # False: an image-free ablation; the camera tokens are zeros (the encoder never runs), so the
     # network sees only ego motion (CTA) and, with kinematic_prior, the integrated articulation.
     use_images: bool = True
+    # An extra head (off in the paper's recipe) that predicts per-component Laplace scales of the
+    # final pose's error, ``out["log_scale"] (B, 6)``: translation in CAM_FRONT axes (m) and the
+    # rotation vector of the error in CAM_BACK axes (rad), the order of the fusion estimator's
+    # dCAP measurement (dcap_jax.baselines.fusion.pose_residual), trained with losses.laplace_nll.
+    uncertainty: bool = False
+    # False: the scale head reads the refined token through stop_gradient and the NLL sees the pose
+    # error gradient-stopped, so the pose trains on the L1 terms alone, exactly as without the head
+    # (the scales are a read-out). True: the NLL's gradient also shapes the pose network.
+    uncertainty_joint: bool = False
 
     @property
     def token_dim(self) -> int:

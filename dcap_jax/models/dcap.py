@@ -24,7 +24,8 @@ Choices the paper leaves open (each documented where it is made):
 * Extensions beyond the paper (off by default): ``pose_head="hitch"`` derives the pose from a
   predicted hitch rotation and the truck's two rigid lever arms ``arms (B, 2, 4, 4)``
   (``dcap_jax.baselines.hitch.lever_arms``); ``kinematic_prior`` starts the refinement from the
-  off-axle-hitch articulation integrated from ego motion, ``kin (B, 2)`` (refine.py).
+  off-axle-hitch articulation integrated from ego motion, ``kin (B, 2)`` (refine.py);
+  ``uncertainty`` adds per-component Laplace scales of the pose error (head.ScaleHead).
 
 ``validate_inputs`` is called by ``DCAP.__call__``: shape errors are raised while tracing (before
 anything compiles), value errors (NaN/Inf, images outside [0, 1], no current frame, no camera) on
@@ -105,7 +106,8 @@ class DCAP(nn.Module):
         arms: jax.Array | None = None,
         kin: jax.Array | None = None,
     ) -> dict:
-        """CTA over the queue, then refinement -> ``{"pose_enc": (B, I, 7)}``.
+        """CTA over the queue, then refinement -> ``{"pose_enc": (B, I, 7)}`` (plus ``"log_scale" (B, 6)``
+        with ``cfg.uncertainty``).
 
         ``rear_tokens (B, Q, C)``, ``ego_motion (B, Q, 3)``, ``history_valid (B, Q)``;
         ``context (B, S, C)`` the current frame's camera tokens (needed with ``refine_context``);
@@ -117,7 +119,10 @@ class DCAP(nn.Module):
             g = rear_tokens[:, -1]
         arms = None if arms is None else arms.astype(jnp.float32)
         kin = None if kin is None else kin.astype(jnp.float32)
-        return {"pose_enc": self.refine(g, context, camera_mask, arms, kin)}
+        out = self.refine(g, context, camera_mask, arms, kin)
+        if self.cfg.uncertainty:
+            return {"pose_enc": out[0], "log_scale": out[1]}
+        return {"pose_enc": out}
 
     def __call__(
         self,
@@ -136,7 +141,9 @@ class DCAP(nn.Module):
         with ``pose_head="hitch"`` or ``kinematic_prior``), ``kin (B, 2)`` = (articulation
         integrated from the ego motion since the clip start, its sensitivity to the start value)
         of the current frame (needed with ``kinematic_prior``)
-        -> ``{"pose_enc": (B, iterations, 7)}``, the last iteration being the final pose."""
+        -> ``{"pose_enc": (B, iterations, 7)}``, the last iteration being the final pose; with
+        ``cfg.uncertainty`` also ``"log_scale" (B, 6)``, the log Laplace scales of the final pose's
+        error (:func:`dcap_jax.losses.pose_error6`'s order)."""
         cfg = self.cfg
         validate_inputs(cfg, images, ego_motion, history_valid, camera_mask, tokens=tokens, arms=arms, kin=kin)
         if tokens is None and not cfg.use_images:

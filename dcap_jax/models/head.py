@@ -13,6 +13,11 @@ POSE_DIM = 7  # [tx, ty, tz, qw, qx, qy, qz], see dcap_jax.stt4at.geometry
 
 
 HITCH_DIM = 3  # (roll, pitch, yaw) of R_hitch, the trailer's axes in the tractor's
+SCALE_DIM = 6  # Laplace scales of [t error (3), rotation-vector error (3)], fusion.pose_residual's order
+# Start of the predicted scales: the order of the default run's errors (decimetres, centiradians),
+# so the first steps do not spend the NLL on moving log b by several units.
+LOG_SCALE_INIT = (-2.3, -2.3, -2.3, -4.6, -4.6, -4.6)  # log(0.1 m), log(0.01 rad)
+LOG_SCALE_RANGE = (-9.2, 2.3)  # b in [1e-4, 10]: keeps 1 / b finite on frames the model fits exactly
 
 
 class PoseHead(nn.Module):
@@ -25,6 +30,24 @@ class PoseHead(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
         return Mlp(c // 2, self.out_dim, self.dtype, name="mlp")(x).astype(jnp.float32)
+
+
+class ScaleHead(nn.Module):
+    """``(..., C) -> (..., 6)`` log Laplace scales of the pose error, clipped to ``LOG_SCALE_RANGE``.
+
+    An MLP like :class:`PoseHead` whose output layer starts at zero, so every scale starts at
+    ``LOG_SCALE_INIT``; always float32.
+    """
+
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        h = nn.gelu(nn.Dense(c // 2, dtype=self.dtype, name="fc1")(x), approximate=False)
+        raw = nn.Dense(SCALE_DIM, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="fc2")(h)
+        log_b = raw.astype(jnp.float32) + jnp.asarray(LOG_SCALE_INIT, jnp.float32)
+        return jnp.clip(log_b, *LOG_SCALE_RANGE)
 
 
 def _axis_quat(angle: jax.Array, axis: int) -> jax.Array:

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from dcap_jax.models.config import DCAPConfig
-from dcap_jax.models.head import HITCH_DIM, POSE_DIM, PoseHead, activate_pose, hitch_pose
+from dcap_jax.models.head import HITCH_DIM, POSE_DIM, PoseHead, ScaleHead, activate_pose, hitch_pose
 from dcap_jax.models.layers import LN_EPS, Block, dtype_of
 
 # The hitch head's angle deltas are scaled down: 0.1 rad of yaw already swings CAM_BACK by
@@ -37,6 +37,10 @@ class PoseRefiner(nn.Module):
     1 at the clip start and decaying as the truck drives), plus a learned offset; the
     sensitivity also enters the pose conditioning, so the network can tell a fresh prior from a
     settled one.
+
+    ``cfg.uncertainty``: a :class:`ScaleHead` on the last iteration's refined token adds the log
+    Laplace scales of the final pose's error; the call then returns ``(poses, log_scale (B, 6))``.
+    Its input is gradient-stopped unless ``cfg.uncertainty_joint``.
     """
 
     cfg: DCAPConfig
@@ -49,10 +53,11 @@ class PoseRefiner(nn.Module):
         context_mask: jax.Array | None = None,
         arms: jax.Array | None = None,
         kin: jax.Array | None = None,
-    ) -> jax.Array:
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
         """``token (B, C)``; ``context (B, S, C)`` the current camera tokens (used with
         ``cfg.refine_context``), ``context_mask (B, S)`` bool or None; ``arms (B, 2, 4, 4)`` (hitch
-        head or kinematic prior), ``kin (B, 2)`` (kinematic prior) -> ``(B, I, 7)``."""
+        head or kinematic prior), ``kin (B, 2)`` (kinematic prior) -> ``(B, I, 7)`` (and ``(B, 6)``
+        with ``cfg.uncertainty``)."""
         cfg = self.cfg
         dt = dtype_of(cfg.dtype)
         b, c = token.shape
@@ -105,11 +110,16 @@ class PoseRefiner(nn.Module):
             x = gate * (adaln_norm(tok) * (1 + scale) + shift) + tok
             for blk in trunk:
                 x = blk(x, key_mask=key_mask)
-            delta = head(trunk_norm(x[:, 0]))
+            feat = trunk_norm(x[:, 0])
+            delta = head(feat)
             if hitch:
                 state = state + HITCH_DELTA_SCALE * delta
                 outputs.append(hitch_pose(state, arms))
             else:
                 state = state + delta
                 outputs.append(activate_pose(state))
-        return jnp.stack(outputs, axis=1)
+        poses = jnp.stack(outputs, axis=1)
+        if cfg.uncertainty:
+            feat = feat if cfg.uncertainty_joint else jax.lax.stop_gradient(feat)
+            return poses, ScaleHead(dt, name="scale_head")(feat)
+        return poses
