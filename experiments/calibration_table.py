@@ -14,7 +14,8 @@ pose error, :func:`dcap_jax.metrics.pose_error6`'s order):
    holds that share of the predicted 3-D distribution), with the raw scales and with ``tau b``
    (:func:`dcap_jax.metrics.laplace_coverage`);
 3. dCAP predictions for :mod:`experiments.fusion_table` (``--dcap <out>/dcap``):
-   ``clean.npz`` on the clean test split and one file per camera fault scenario, where the
+   ``clean.npz`` on the clean test split and one file per camera fault scenario (and
+   ``<out>/dcap_val/clean.npz`` on the val split, where the fusion's choices are made), where the
    camera-health check (:func:`experiments.fusion_table.camera_ok`) masks a blacked-out, frozen or
    dropped camera out of dCAP's input, as camera dropout does in training. The covariance is the
    calibrated Laplace variance ``2 (tau b)^2`` per component (:func:`fusion.laplace_variance`).
@@ -55,6 +56,13 @@ def run_outputs(run: str, sp: runner.Split, camera_ok: np.ndarray | None = None)
     return {**out, "scale": np.exp(out["log_scale"]), "error": metrics.pose_error6(out["T_pred"], sp.T_front_rear)}
 
 
+def save_predictions(path: str, out: dict, sp: runner.Split, tau: float) -> None:
+    """:func:`experiments.fusion_table.save_dcap` of a run's outputs, variances ``2 (tau b)^2``."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    var = np.asarray(fusion.laplace_variance(np.log(out["scale"]), tau), np.float64)
+    fusion_table.save_dcap(path, out["T_pred"], var, sp.scene_name, sp.frame_index)
+
+
 def coverage_rows(cov: dict, label: str) -> list[dict]:
     return [{"method": label, "component": name, "in68": v["in68"], "in95": v["in95"],
              "mean_scale": v["mean_scale"]} for name, v in cov.items()]
@@ -69,6 +77,20 @@ def markdown(result: dict) -> str:
             lines.append(f"| {r['method']} | {scen} | {r['component']} | {r['in68']:.3f} | {r['in95']:.3f} | "
                          f"{r['mean_scale']:.4f} |")
     return "\n".join(lines) + "\n"
+
+
+def calibration_record(result: dict, table_id: str, split: str, data: str, command: str, date: str) -> dict:
+    """The ``calibration_tables`` record of a result (every scenario but val, raw and calibrated rows)."""
+    tau = result["temperature"]
+    rows = [dict(r, scenario=scen) for scen, e in result["scenarios"].items() if scen != "val" for r in e["rows"]]
+    return results_doc.make_calibration_table(
+        table_id, f"Calibration of dCAP's predicted uncertainty, {split} split", rows, split=split, data=data,
+        command=command, date=date, temperature=tau,
+        notes=[f"Temperature fitted on the val split ({result['val_frames']} frames): tau = mean(|e| / b) "
+               f"= {tau:.3f}; nothing fitted on {split}.",
+               "Component regions: the central Laplace interval |e_i| <= -b_i log(1 - p); t_norm / r_norm: "
+               "the ball holding p of the predicted 3-D distribution (Monte Carlo radius).",
+               "Camera scenarios: the failed camera (camera-health check) masked out of dCAP's input."])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("temperature %.3f from %d val frames", tau, len(val["error"]))
     dcap_dir = os.path.join(args.out, "dcap")
     os.makedirs(dcap_dir, exist_ok=True)
+    save_predictions(os.path.join(args.out, "dcap_val", "clean.npz"), val, runner.load_split(args.data, "val"), tau)
     train = runner.load_split(args.data, "train")
     result = {"run": args.run, "temperature": tau, "val_frames": len(val["error"]), "scenarios": {}}
     result["scenarios"]["val"] = {"rows": coverage_rows(metrics.laplace_coverage(val["error"], val["scale"], LEVELS),
@@ -110,9 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = metrics.summarize(metrics.pose_errors(out["T_pred"], sp.T_front_rear))
         result["scenarios"][scenario] = {"rows": rows, "pose": summary,
                                          "camera_flagged": None if cam_ok is None else int((~cam_ok).sum())}
-        var = np.asarray(fusion.laplace_variance(np.log(out["scale"]), tau), np.float64)
-        fusion_table.save_dcap(os.path.join(dcap_dir, f"{scenario}.npz"), out["T_pred"], var, sp.scene_name,
-                               sp.frame_index)
+        save_predictions(os.path.join(dcap_dir, f"{scenario}.npz"), out, sp, tau)
         log.info("%s: dCAP %.3f m / %.4f rad", scenario, summary["dT"], summary["rra_rad"])
     os.makedirs(args.out, exist_ok=True)
     for name, text in (("calibration.json", json.dumps(result, indent=1, default=float)),
@@ -123,18 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(tmp, os.path.join(args.out, name))
     if args.record:
         command = "python -m experiments.calibration_table " + shlex.join(
-            a for a in (argv if argv is not None else sys.argv[1:]))
-        test_rows = [dict(r, scenario=scen) for scen, e in result["scenarios"].items() if scen != "val"
-                     for r in e["rows"]]
-        table = results_doc.make_calibration_table(
-            args.table_id, f"Calibration of dCAP's predicted uncertainty, {args.split} split",
-            test_rows, split=args.split, data=args.data, command=command, date=args.date, temperature=tau,
-            notes=[f"Temperature fitted on the val split ({result['val_frames']} frames): tau = mean(|e| / b) "
-                   f"= {tau:.3f}; nothing fitted on {args.split}.",
-                   "Component regions: the central Laplace interval |e_i| <= -b_i log(1 - p); t_norm / r_norm: "
-                   "the ball holding p of the predicted 3-D distribution (Monte Carlo radius).",
-                   "Camera scenarios: the failed camera (camera-health check) masked out of dCAP's input."])
-        results_doc.record_calibration(args.record, table)
+            argv if argv is not None else sys.argv[1:])
+        results_doc.record_calibration(args.record, calibration_record(result, args.table_id, args.split, args.data,
+                                                                       command, args.date))
     sys.stdout.write(markdown(result))
     log.info("done in %.0f s", time.time() - t0)
     return 0

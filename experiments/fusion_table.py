@@ -121,11 +121,13 @@ def camera_ok(sp: runner.Split) -> np.ndarray:
 
 
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
-             cam_ok: np.ndarray | None = None) -> tuple[dict, dict, dict]:
+             cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0) -> tuple[dict, dict, dict]:
     """``({row: (N, 4, 4)}, {row: (N,) valid}, fused diagnostics)`` over the split's scenes.
 
     ``dcap``: ``(T (N, 4, 4), cov (N, 6, 6))`` from :func:`load_dcap` adds the dCAP rows; its
-    covariance is scaled by :func:`fusion.dcap_covariance_weight` of ``cam_ok (N, 6)``.
+    covariance is scaled by :func:`fusion.dcap_covariance_weight` of ``cam_ok (N, 6)`` and by
+    ``dcap_inflation`` (dCAP's errors are correlated from frame to frame, which the filter's
+    white-noise model does not know: a factor chosen on the val split, see ``--dcap-inflation``).
     """
     rows = ROWS + (DCAP_ROWS if dcap is not None else ())
     pred = {k: [] for k in rows}
@@ -141,7 +143,7 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
         if dcap is not None:
             sl = slice(off, off + len(s.rows))
             weight = np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None else 1.0
-            cov = dcap[1][sl] * np.reshape(weight, (-1, 1, 1))
+            cov = dcap[1][sl] * np.reshape(weight, (-1, 1, 1)) * dcap_inflation
             pred[DCAP].append(dcap[0][sl])
             with_dcap = dict(inputs, noise=noise, dcap_pose=jnp.asarray(dcap[0][sl], jnp.float32),
                              dcap_cov=jnp.asarray(cov, jnp.float32), dt=s.dt)
@@ -250,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dcap", default=None,
                    help="folder of dCAP predictions (save_dcap): <scenario>.npz, else clean.npz for the "
                         "scenarios that leave the images alone; adds the dCAP rows")
+    p.add_argument("--dcap-inflation", type=float, default=1.0,
+                   help="factor on dCAP's covariance in the filter (choose it on the val split)")
     p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
     p.add_argument("--table-id", default="fusion_dcap_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -273,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                     break
         cam_ok = camera_ok(sp) if camera or dcap_file else None
         dcap = load_dcap(dcap_file, sp) if dcap_file else None
-        pred, valid, diag = run_rows(sp, T_static, noise, dcap, cam_ok)
+        pred, valid, diag = run_rows(sp, T_static, noise, dcap, cam_ok, args.dcap_inflation)
         gt = sp.T_front_rear
         summ = score(pred, valid, gt)
         entry = {"rows": {k: {m: v[m] for m in ("dT", "dx", "dy", "dz", "rra_rad", "n") if m in v}
