@@ -165,10 +165,11 @@ def laplace_radius(scale, level: float) -> np.ndarray:
     return -np.asarray(scale, np.float64) * np.log1p(-level)
 
 
-def laplace_norm_radius(scale, level: float, samples: int = 4096, seed: int = 0) -> np.ndarray:
+def laplace_norm_radius(scale, level, samples: int = 4096, seed: int = 0) -> np.ndarray:
     """Radius ``r (N,)`` with ``P(‖e‖ <= r) = level`` for ``e`` of independent Laplace components of
-    scales ``scale (N, k)``. No closed form: Monte Carlo with one fixed set of standard Laplace
-    draws for every frame (the radius is then a smooth, monotone function of the scales)."""
+    scales ``scale (N, k)``; ``level`` a float, or a sequence of L levels for ``(L, N)``. No closed
+    form: Monte Carlo with one fixed set of standard Laplace draws for every frame (the radius is
+    then a smooth, monotone function of the scales)."""
     scale = np.asarray(scale, np.float64)
     u = np.random.default_rng(seed).laplace(size=(samples, scale.shape[-1]))
     norms = np.linalg.norm(scale[:, None, :] * u[None], axis=-1)  # (N, samples)
@@ -204,7 +205,7 @@ def laplace_coverage(error, scale, levels: Sequence[float] = (0.68, 0.95)) -> di
         out[name]["mean_scale"] = float(np.mean(scale[:, i]))
     for name, sl in (("t_norm", slice(0, 3)), ("r_norm", slice(3, 6))):
         norm = np.linalg.norm(error[:, sl], axis=-1)
-        radii = {p: laplace_norm_radius(scale[:, sl], p) for p in levels}
+        radii = dict(zip(levels, laplace_norm_radius(scale[:, sl], list(levels))))
         out[name] = {f"in{round(100 * p)}": float(np.mean(norm <= radii[p])) for p in levels}
         out[name]["mean_scale"] = float(np.mean(radii[levels[0]]))
     return out

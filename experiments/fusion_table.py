@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     header = [(f"Fault tables: split '{args.split}' of {args.data}, fault seed {args.seed}, "
                f"{len(train.scenes)} training scenes for tuning; {time.time() - t0:.0f} s."), "",
               ("dCAP rows from " + args.dcap if args.dcap else
-               "No dCAP rows: no --dcap predictions given (no trained run with a covariance head yet)."), ""]
+               "No dCAP rows: no --dcap predictions given (experiments.calibration_table writes them)."), ""]
     os.makedirs(args.out, exist_ok=True)
     for name, text in (("fusion_table.md", "\n".join(header + md) + "\n"),
                        ("fusion_table.json", json.dumps({"noise": dataclasses.asdict(noise), "scenarios": results},

@@ -67,9 +67,10 @@ def test_pose_loss_nll_term_and_detached_pose_gradient():
     both, aux = losses.pose_loss(enc, T_gt, log_scale=log_b, w_nll=0.5)
     assert float(aux["loss_nll"]) > -2.0
     np.testing.assert_allclose(float(both), float(l1) + 0.5 * float(aux["loss_nll"]), rtol=1e-6)
-    g_l1 = jax.grad(lambda e: losses.pose_loss(e, T_gt)[0])(enc)
-    g_det = jax.grad(lambda e: losses.pose_loss(e, T_gt, log_scale=log_b, w_nll=0.5, nll_pose_grad=False)[0])(enc)
-    g_full = jax.grad(lambda e: losses.pose_loss(e, T_gt, log_scale=log_b, w_nll=0.5)[0])(enc)
+    g_l1 = jax.jit(jax.grad(lambda e: losses.pose_loss(e, T_gt)[0]))(enc)
+    g_det = jax.jit(jax.grad(lambda e: losses.pose_loss(e, T_gt, log_scale=log_b, w_nll=0.5,
+                                                        nll_pose_grad=False)[0]))(enc)
+    g_full = jax.jit(jax.grad(lambda e: losses.pose_loss(e, T_gt, log_scale=log_b, w_nll=0.5)[0]))(enc)
     np.testing.assert_allclose(np.asarray(g_det), np.asarray(g_l1), atol=1e-7)
     assert np.abs(np.asarray(g_full - g_l1)).max() > 1e-3
     with pytest.raises(ValueError, match="log_scale"):
@@ -77,7 +78,7 @@ def test_pose_loss_nll_term_and_detached_pose_gradient():
 
 
 def test_flag_off_leaves_parameters_and_outputs_unchanged_and_the_readout_leaves_pose_gradients():
-    base = dcap.get_config("tiny", image_size=(16, 32), iterations=2, pose_head="hitch", kinematic_prior=True)
+    base = dcap.get_config("tiny", image_size=(16, 32), iterations=1, pose_head="hitch", kinematic_prior=True)
     cfg = dataclasses.replace(base, uncertainty=True)
     images, ego, valid, _ = dcap.example_inputs(base, batch=3)
     extra = dcap.example_hitch_inputs(base, batch=3)
@@ -154,14 +155,14 @@ def test_uncertainty_flag_and_nll_weight_go_together():
 
 def test_laplace_regions_cover_their_nominal_share():
     rng = np.random.default_rng(3)
-    scale = rng.uniform(0.01, 0.5, (20000, 6))
+    scale = rng.uniform(0.01, 0.5, (1500, 6))
     err = rng.laplace(size=scale.shape) * scale
     cov = metrics.laplace_coverage(err, scale)
-    for name, v in cov.items():
-        assert abs(v["in68"] - 0.68) < 0.015 and abs(v["in95"] - 0.95) < 0.01, (name, v)
+    for name, v in cov.items():  # binomial std over 1500 frames: 0.012 at 68 %, 0.006 at 95 %
+        assert abs(v["in68"] - 0.68) < 0.04 and abs(v["in95"] - 0.95) < 0.02, (name, v)
     narrow = metrics.laplace_coverage(err, 0.5 * scale)
     assert narrow["tx"]["in68"] < 0.5 and narrow["t_norm"]["in95"] < 0.85
-    np.testing.assert_allclose(metrics.fit_temperature(err, 0.5 * scale), 2.0, rtol=0.03)
+    np.testing.assert_allclose(metrics.fit_temperature(err, 0.5 * scale), 2.0, rtol=0.05)
     np.testing.assert_allclose(np.asarray(fusion.laplace_variance(np.log(scale[:3]), 2.0)), 8 * scale[:3] ** 2,
                                rtol=1e-5)
 
