@@ -6,6 +6,7 @@ CLI::
     python -m articulated_sim.dataset --preset mini --out data/mini        # 18 short scenes, 112x64 (tests)
     python -m articulated_sim.dataset --preset paper --out data/stt4at     # the paper's 87 scenes at 1600x900
     python -m articulated_sim.dataset --preset mini --out data/m2 --scenes 4 --width 224 --height 128 --workers 2
+    python -m articulated_sim.dataset --out data/default_dense --dense    # + depth/class/instance (make pretrain)
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
@@ -98,6 +99,7 @@ class DatasetConfig:
     split: str = "random"
     renderer: str = "mujoco"
     test_towns: int = 2  # towns held out for the test split (their scenes are test, never train/val)
+    dense: bool = False  # also write per-pixel depth, class and instance (samples/<scene>/dense.npz)
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -200,13 +202,13 @@ RENDER_FRAMES = 4  # frames per render call: a fixed batch shape, compiled once 
 
 
 def _render_clip(static: types.Geoms, dyn: types.Geoms, T_world_cam: np.ndarray, K: np.ndarray, width: int,
-                 height: int, renderer: str = "mujoco") -> tuple[np.ndarray, np.ndarray]:
-    """RGB ``(T, 6, H, W, 3)`` uint8 and instance ids ``(T, 6, H, W)`` of a clip (jit: in fixed-size frame chunks)."""
+                 height: int, renderer: str = "mujoco") -> dict[str, np.ndarray]:
+    """``rgb (T, 6, H, W, 3)`` uint8, ``depth``, ``seg`` and ``instance`` ``(T, 6, H, W)`` of a clip
+    (the contract of :func:`render.render`; jit: in fixed-size frame chunks)."""
     if renderer == "mujoco":
-        out = raster.render_clip(static, dyn, T_world_cam, K, width, height)
-        return out["rgb"], out["instance"]
+        return raster.render_clip(static, dyn, T_world_cam, K, width, height)
     T = T_world_cam.shape[0]
-    rgb, inst = [], []
+    chunks: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "depth", "seg", "instance")}
     for f0 in range(0, T, RENDER_FRAMES):
         frames = np.minimum(np.arange(f0, f0 + RENDER_FRAMES), T - 1)
         geoms = render.concat_geoms(
@@ -216,9 +218,9 @@ def _render_clip(static: types.Geoms, dyn: types.Geoms, T_world_cam: np.ndarray,
         out = render.render(geoms, jnp.asarray(T_world_cam[frames], jnp.float32), jnp.asarray(K, jnp.float32),
                             width, height)
         n = min(RENDER_FRAMES, T - f0)
-        rgb.append(np.asarray(out["rgb"])[:n])
-        inst.append(np.asarray(out["instance"])[:n])
-    return np.concatenate(rgb), np.concatenate(inst)
+        for k, v in chunks.items():
+            v.append(np.asarray(out[k])[:n])
+    return {k: np.concatenate(v) for k, v in chunks.items()}
 
 
 def _lidar_sweeps(static: types.Geoms, dyn: types.Geoms, T_world_tractor: np.ndarray, config: lidar.LidarConfig,
@@ -444,6 +446,9 @@ def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
 def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compile_cache: str | None) -> dict[str, int]:
     config_path = os.path.join(out, "generator_config.json")
     cfg_json = dataclasses.asdict(cfg) | {"generator_version": GENERATOR_VERSION}
+    if not cfg.dense:
+        # Recorded only when on: exports made before the flag existed keep resuming.
+        del cfg_json["dense"]
     if os.path.isfile(config_path):
         with open(config_path) as f:
             old = json.load(f)
@@ -548,7 +553,8 @@ def _write_one(cfg: DatasetConfig, out: str, i: int, scenario: scenarios.Scenari
     dyn = render.concat_geoms(truck_geoms, agents.agent_geoms(tracks))
     static = pack_static(town.geoms, slots)
     K = np.asarray(rig.K)
-    rgb, instance = _render_clip(static, dyn, np.asarray(traj.T_world_cam), K, cfg.width, cfg.height, cfg.renderer)
+    frames = _render_clip(static, dyn, np.asarray(traj.T_world_cam), K, cfg.width, cfg.height, cfg.renderer)
+    rgb, instance = frames["rgb"], frames["instance"]
     sweeps = _lidar_sweeps(static, dyn, np.asarray(traj.T_world_tractor, np.float32), lidar_cfg, keys["lidar"])
     g = gnss.simulate_gnss_imu(traj, keys["gnss"])
     readings = {unit: {f: np.asarray(getattr(getattr(g, unit), f)) for f in ("position", "heading", "gyro", "accel")}
@@ -570,6 +576,7 @@ def _write_one(cfg: DatasetConfig, out: str, i: int, scenario: scenarios.Scenari
         agents=agent_tracks, map_name=name, world_offset=np.array([-smap.origin[0], -smap.origin[1], 0.0]),
         description=f"{town_name}, {scenarios.MANEUVERS[int(scenario.maneuver)]}, {trailer_type} trailer, "
                     f"frames {start}-{start + length - 1} of the rollout",
+        dense={k: frames[k] for k in export.DENSE_FIELDS} if cfg.dense else None,
     )
     export.write_scene(out, scene, jpeg_quality=cfg.jpeg_quality)
 
@@ -695,6 +702,8 @@ def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
         over["test_towns"] = args.test_towns
     if args.trailer_types:
         over["trailer_types"] = tuple(args.trailer_types.split(","))
+    if getattr(args, "dense", False):
+        over["dense"] = True
     return dataclasses.replace(cfg, **over)
 
 
@@ -731,6 +740,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help=f"comma-separated subset of {','.join(truck.TRAILER_TYPE_NAMES)}")
     p.add_argument("--test-towns", dest="test_towns", type=int,
                    help="towns held out for the test split (default: the preset's, 2; fewer with --towns)")
+    p.add_argument("--dense", action="store_true",
+                   help="also write per-pixel depth, class and instance per scene (samples/<scene>/dense.npz)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="scene-writing worker processes (default: the CPU count; the output does not depend on it)")
     p.add_argument("--compile-cache", dest="compile_cache",

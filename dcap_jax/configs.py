@@ -82,6 +82,9 @@ class TrainConfig:
     max_eval_batches: int = 0  # 0 = the whole validation split
     augment: AugmentConfig = AugmentConfig()  # training-time image augmentation (off by default)
     static_pose_prior: bool = True  # experiments.train starts the pose head at the static calibration
+    # A pretraining run folder (`make pretrain`: runs/pretrain) whose encoder replaces the random one
+    # at the start of a fresh run; frozen or fine-tuned as model.frozen_encoder says. "": random.
+    pretrained_encoder: str = ""
     distributed: bool = False  # call jax.distributed.initialize (multi-host)
 
     def validate(self) -> None:
@@ -144,8 +147,9 @@ def _dataclass_from_dict(cls, d: dict):
     return cls(**kwargs)
 
 
-def override(cfg: TrainConfig, assignments: Iterable[str]) -> TrainConfig:
-    """Apply ``key.sub=value`` strings (values parsed as JSON, else kept as strings)."""
+def override(cfg, assignments: Iterable[str]):
+    """Apply ``key.sub=value`` strings (values parsed as JSON, else kept as strings) to a TrainConfig
+    (or any config dataclass with ``to_dict`` / ``from_dict``, e.g. ``PretrainConfig``)."""
     d = cfg.to_dict()
     for item in assignments:
         if "=" not in item:
@@ -164,7 +168,7 @@ def override(cfg: TrainConfig, assignments: Iterable[str]) -> TrainConfig:
         if parts[-1] not in node and node is not d.get("model"):
             raise ValueError(f"override {key!r}: unknown field {parts[-1]!r}")
         node[parts[-1]] = value
-    return TrainConfig.from_dict(d)
+    return type(cfg).from_dict(d)
 
 
 def with_pose_prior(cfg: TrainConfig, T_front_rear: np.ndarray) -> TrainConfig:

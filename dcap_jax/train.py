@@ -36,7 +36,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
-from dcap_jax import augment, losses, metrics
+from dcap_jax import augment, losses, metrics, pretrain
 from dcap_jax.checkpoint import CONFIG_FILE, RunCheckpointer, write_json_atomic
 from dcap_jax.configs import LossConfig, TrainConfig
 from dcap_jax.data import BatchSource
@@ -288,6 +288,8 @@ def train(
     horizon = total_steps if cfg.optim.schedule == "cosine" else 0
     spec = StepSpec(model=model_cfg, optim=cfg.optim, loss=cfg.loss, total_steps=horizon, augment=cfg.augment)
     config_record = json.loads(json.dumps({"train": cfg.to_dict(), "model": dataclasses.asdict(model_cfg)}))
+    # Checked before the run folder is claimed: a missing or mismatched checkpoint leaves nothing behind.
+    pretrained = pretrain.load_encoder_params(cfg.pretrained_encoder, model_cfg) if cfg.pretrained_encoder else None
     _claim_run_dir(run_dir, config_record)
 
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -300,7 +302,13 @@ def train(
     ckpt = RunCheckpointer(run_dir, keep_last=cfg.keep_last, keep_best=cfg.keep_best)
     restored = ckpt.restore_latest(abstract)
     if restored is None:
-        state, resumed_from = jax.device_put(init_state_jit(spec, example, cfg.seed), replicated), None
+        state = init_state_jit(spec, example, cfg.seed)
+        if pretrained is not None:
+            # Adam's moments start at zero whatever the values, so swapping parameters after init is exact.
+            state = state.replace(params=pretrain.with_encoder(state.params, pretrained))
+            log.info("encoder initialised from %s (%s)", cfg.pretrained_encoder,
+                     "frozen" if model_cfg.frozen_encoder else "fine-tuned")
+        state, resumed_from = jax.device_put(state, replicated), None
     else:
         state, resumed_from = restored
         log.info("resuming %s from step %d", run_dir, resumed_from)

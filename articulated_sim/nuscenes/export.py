@@ -4,6 +4,8 @@ Layout under ``root``::
 
     samples/<scene>/<CHANNEL>/<scene>__<CHANNEL>__<timestamp>.jpg|.pcd.bin
     samples/<scene>/tables.json     that scene's records (written last; the folder appears by rename)
+    samples/<scene>/dense.npz       optional (``--dense``): per-pixel depth, class and instance of every
+                                    camera image (:data:`DENSE_FIELDS`, docs/dataset.md)
     maps/<town>/<layer>.png         semantic layers at MAP_RESOLUTION m/px, origin at the bottom-left
     maps/<town>/meta.json
     <version>/<table>.json          the 13 nuScenes tables plus EXTRA_TABLES (built by ``finalize``)
@@ -73,6 +75,14 @@ VISIBILITY_LEVELS: tuple[tuple[str, str], ...] = (
 )
 MOVING_SPEED = 0.3  # m/s; below this an agent counts as stopped
 
+DENSE_FILE = "dense.npz"
+DENSE_FIELDS: dict[str, type] = {"depth": np.float16, "seg": np.uint8, "instance": np.int16}
+"""Arrays of ``samples/<scene>/dense.npz``, each ``(T, 6, H, W)`` like the scene's images (camera
+order of ``CAMERA_NAMES``): ``depth`` meters along the optical axis (0 where nothing is hit;
+float16 keeps 1e-3 relative precision), ``seg`` the ``types.SEG_CLASSES`` id (the truck's own
+``tractor`` and ``trailer`` included), ``instance`` the agent instance (-1 for sky, static stuff
+and the truck)."""
+
 
 def token(*parts: Any) -> str:
     """Deterministic 32-hex token (same inputs, same dataset bytes)."""
@@ -123,6 +133,7 @@ class SceneInput:
     agents: AgentTracks | None = None
     map_name: str = ""  # the TownMap this scene lies on; each procedural town instance is its own map
     world_offset: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))  # (3,) added to global positions
+    dense: Mapping[str, np.ndarray] | None = None  # DENSE_FIELDS -> (T, 6, H, W), written to dense.npz when given
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,6 +164,7 @@ def scene_from_trajectory(
     description: str = "",
     map_name: str = "",
     world_offset: np.ndarray | None = None,
+    dense: Mapping[str, np.ndarray] | None = None,
 ) -> SceneInput:
     """Adapt one rollout (:class:`types.Trajectory`, ``(T, ...)`` leaves) and its sensors to the exporter."""
     return SceneInput(
@@ -164,7 +176,7 @@ def scene_from_trajectory(
         maneuver=np.asarray(traj.maneuver, dtype=np.int64), maneuver_names=tuple(maneuver_names),
         K=_f64(rig.K), images=np.asarray(images), T_tractor_lidar=_f64(T_tractor_lidar), lidar=list(lidar),
         gnss=gnss, agents=agents, map_name=map_name,
-        world_offset=np.zeros(3) if world_offset is None else _f64(world_offset),
+        world_offset=np.zeros(3) if world_offset is None else _f64(world_offset), dense=dense,
     )
 
 
@@ -224,6 +236,12 @@ def _validate_input(s: SceneInput) -> None:
         raise ValueError(f"scene {s.name}: time must be non-empty and strictly increasing")
     if np.any((s.maneuver < 0) | (s.maneuver >= len(s.maneuver_names))):
         raise ValueError(f"scene {s.name}: maneuver index outside maneuver_names")
+    if s.dense is not None:
+        if set(s.dense) != set(DENSE_FIELDS):
+            raise ValueError(f"scene {s.name}: dense needs the fields {sorted(DENSE_FIELDS)}, got {sorted(s.dense)}")
+        for k, v in s.dense.items():
+            if np.shape(v) != s.images.shape[:4]:
+                raise ValueError(f"scene {s.name}: dense {k} has shape {np.shape(v)}, expected {s.images.shape[:4]}")
     if s.agents is not None:
         A = len(s.agents.category)
         bad = [c for c in s.agents.category if c not in CATEGORIES]
@@ -379,6 +397,10 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
 
     if scene.agents is not None:
         _write_agents(t, scene, sample_tok, shift, lidar_world)
+    if scene.dense is not None:
+        # Inside the scene's temporary folder: it appears with the scene, by the same rename.
+        np.savez_compressed(os.path.join(tmp, DENSE_FILE),
+                            **{k: np.asarray(scene.dense[k]).astype(dt) for k, dt in DENSE_FIELDS.items()})
 
     _atomic_write_json(os.path.join(tmp, "tables.json"), {
         "meta": {"name": scene.name, "index": scene.index, "town": scene.town, "frames": T}, "tables": t,

@@ -183,8 +183,22 @@ def synthetic_map(name: str, traj: types.Trajectory, margin: float = 20.0,
                           resolution=resolution)
 
 
-def write_synthetic_dataset(root: str, num_scenes: int = 3, num_frames: int = 7, version: str = "v1.0-mini") -> dict:
-    """Export ``num_scenes`` synthetic scenes (yaw rates 0.08, 0.12, ... rad/s) and finalize.
+def synthetic_dense(num_frames: int, width: int, height: int) -> dict[str, np.ndarray]:
+    """Dense labels ``(T, 6, H, W)`` of :data:`export.DENSE_FIELDS`: the top quarter sky (class 0,
+    no depth), below it ground (class 1) whose depth falls from 40 m to 4 m towards the bottom row."""
+    rows = np.arange(height)
+    sky = rows < height // 4
+    depth = np.where(sky, 0.0, 40.0 - 36.0 * (rows - height // 4) / max(height - height // 4 - 1, 1))
+    shape = (num_frames, 6, height, width)
+    return {"depth": np.broadcast_to(depth[:, None], shape).astype(np.float32),
+            "seg": np.broadcast_to(np.where(sky, 0, 1)[:, None], shape).astype(np.int32),
+            "instance": np.full(shape, -1, np.int32)}
+
+
+def write_synthetic_dataset(root: str, num_scenes: int = 3, num_frames: int = 7, version: str = "v1.0-mini",
+                            dense: bool = False) -> dict:
+    """Export ``num_scenes`` synthetic scenes (yaw rates 0.08, 0.12, ... rad/s) and finalize
+    (``dense``: with :func:`synthetic_dense` labels).
 
     Returns the ground truth per scene name: ``(Trajectory, CameraRig, AgentTracks)``.
     """
@@ -203,6 +217,7 @@ def write_synthetic_dataset(root: str, num_scenes: int = 3, num_frames: int = 7,
             gnss={u: {"position": np.asarray(getattr(traj, f"T_world_{u}"))[:, :3, 3]} for u in ("tractor", "trailer")},
             maneuver_names=MANEUVER_NAMES, agents=agents, map_name=name,
             world_offset=np.array([-town_map.origin[0], -town_map.origin[1], 0.0]),
+            dense=synthetic_dense(num_frames, rig.width, rig.height) if dense else None,
         )
         export.write_scene(root, scene)
         truth[name] = (traj, rig, agents)

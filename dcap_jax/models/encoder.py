@@ -44,12 +44,19 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class Encoder(nn.Module):
-    """``images (N, S, H, W, 3)`` in [0, 1], ``camera_mask (N, S)`` bool or None -> tokens ``(N, S, C)``."""
+    """``images (N, S, H, W, 3)`` in [0, 1], ``camera_mask (N, S)`` bool or None -> tokens ``(N, S, C)``.
+
+    With ``features=True`` it returns ``(tokens, levels)`` as well: the patch tokens the dense
+    heads of :mod:`dcap_jax.models.geometry_heads` read, ``levels[0]`` the patch embedding
+    ``(N, S, P, D)`` and ``levels[1 + i]`` pair i's frame and global outputs concatenated
+    ``(N, S, P, 2 D)`` (as VGGT's DPT head reads its aggregator's layers). The parameters do not
+    depend on ``features``.
+    """
 
     cfg: DCAPConfig
 
     @nn.compact
-    def __call__(self, images: jax.Array, camera_mask: jax.Array | None = None) -> jax.Array:
+    def __call__(self, images: jax.Array, camera_mask: jax.Array | None = None, features: bool = False):
         cfg = self.cfg
         dt = dtype_of(cfg.dtype)
         n, s, h, w, _ = images.shape
@@ -68,6 +75,7 @@ class Encoder(nn.Module):
         x = x + pos.astype(dt)
         for i in range(cfg.enc_patch_depth):
             x = block(f"patch_block_{i}")(x)
+        levels = [x.reshape(n, s, -1, d)]
 
         # Index 0 of each special-token table is for the reference camera, index 1 for the others.
         cam_tok = self.param("camera_token", nn.initializers.normal(1e-6), (2, 1, d))
@@ -87,7 +95,12 @@ class Encoder(nn.Module):
             frame_out = x
             x = block(f"global_block_{i}")(x.reshape(n, s * t, d), key_mask=global_mask).reshape(n, s, t, d)
             global_out = x
-        return jnp.concatenate([frame_out[:, :, 0], global_out[:, :, 0]], axis=-1).astype(jnp.float32)
+            if features:
+                levels.append(jnp.concatenate([frame_out, global_out], axis=-1)[:, :, t - levels[0].shape[2]:])
+        tokens = jnp.concatenate([frame_out[:, :, 0], global_out[:, :, 0]], axis=-1).astype(jnp.float32)
+        if features:
+            return tokens, [lv.astype(jnp.float32) for lv in levels]
+        return tokens
 
 
 def save_tokens(path: str | os.PathLike, tokens: np.ndarray) -> None:

@@ -1,4 +1,5 @@
-"""Experiment configs: each file defines ``get_config() -> dcap_jax.configs.TrainConfig``.
+"""Experiment configs: each file defines ``get_config() -> dcap_jax.configs.TrainConfig``
+(``pretrain.py``: a ``dcap_jax.pretrain.PretrainConfig``, loaded with ``load(name, PretrainConfig)``).
 
 ``load("default")`` or ``load("experiments/configs/ablation_cca.py")`` returns one; every file's
 docstring says how to run it and what it prints.
@@ -13,8 +14,9 @@ import os
 from dcap_jax.configs import TrainConfig
 
 
-def load(name_or_path: str) -> TrainConfig:
-    """The config of a module name under ``experiments.configs`` or of a ``.py`` file path."""
+def load(name_or_path: str, kind: type = TrainConfig):
+    """The config of a module name under ``experiments.configs`` or of a ``.py`` file path; it must
+    be a ``kind``."""
     if name_or_path.endswith(".py"):
         if not os.path.isfile(name_or_path):
             raise ValueError(f"config file {name_or_path} does not exist")
@@ -31,7 +33,7 @@ def load(name_or_path: str) -> TrainConfig:
     if not hasattr(module, "get_config"):
         raise ValueError(f"config {name_or_path} defines no get_config()")
     cfg = module.get_config()
-    if not isinstance(cfg, TrainConfig):
-        raise ValueError(f"{name_or_path}: get_config() returned {type(cfg).__name__}, not TrainConfig")
+    if not isinstance(cfg, kind):
+        raise ValueError(f"{name_or_path}: get_config() returned {type(cfg).__name__}, not {kind.__name__}")
     cfg.validate()
     return cfg

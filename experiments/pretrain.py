@@ -1,0 +1,106 @@
+"""`make pretrain`: generate the dense export if missing, pretrain the encoder, print its val figures.
+
+    make pretrain                                            # experiments/configs/pretrain.py -> runs/pretrain
+    python -m experiments.pretrain --set num_steps=300 --run-dir runs/pretrain_short
+
+Then train dCAP on it: ``python -m experiments.train --set pretrained_encoder=runs/pretrain``
+(frozen; add ``--set model.frozen_encoder=false`` to fine-tune it). A run folder that already holds
+a checkpoint is refused (pretraining is short: use a new ``--run-dir``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+from PIL import Image
+
+from articulated_sim import viz
+from articulated_sim.types import SEG_CLASSES
+from dcap_jax import pretrain as pt
+from dcap_jax.configs import override
+from dcap_jax.models.geometry_heads import output_size
+from dcap_jax.stt4at.rig import CAMERA_NAMES
+from experiments import configs
+
+log = logging.getLogger("experiments.pretrain")
+
+
+def ensure_dense_dataset(cfg: pt.PretrainConfig) -> None:
+    """Generate ``cfg.data_root`` (``generate_preset`` with ``--dense``) when it is missing."""
+    if os.path.isdir(cfg.data_root):
+        return
+    cmd = [sys.executable, "-m", "articulated_sim.dataset", "--preset", cfg.generate_preset, "--out", cfg.data_root,
+           "--dense"]
+    log.info("dataset %s not found; generating it: %s", cfg.data_root, " ".join(cmd))
+    subprocess.run(cmd, check=True)
+
+
+def prediction_png(path: str, frames: dict, pred: dict, i: int) -> None:
+    """One frame: per camera a row RGB | depth true | depth predicted | classes true | predicted."""
+    h, w = frames["depth"].shape[2:]
+    rows = []
+    for c in range(len(CAMERA_NAMES)):
+        rgb = np.asarray(Image.fromarray(frames["images"][i, c]).resize((w, h), Image.BILINEAR))
+        tiles = [rgb, viz.colorize_depth(frames["depth"][i, c]), viz.colorize_depth(pred["depth"][i, c]),
+                 viz.colorize_seg(frames["seg"][i, c]), viz.colorize_seg(pred["seg"][i, c])]
+        rows.append(np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0))) for t in tiles], axis=1))
+    img = np.concatenate(rows, axis=0)
+    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
+
+
+def summary_table(val: dict) -> str:
+    lines = [f"depth abs-rel {val['depth_abs_rel']:.3f}, delta<1.25 {val['depth_delta1']:.3f}; "
+             f"segmentation mIoU {val['seg_miou']:.3f} (pixel accuracy {val['seg_pixel_acc']:.3f}); "
+             f"IoU tractor {val['seg_iou'][SEG_CLASSES.index('tractor')]}, "
+             f"trailer {val['seg_iou'][SEG_CLASSES.index('trailer')]}",
+             "", "| Camera (in CAM_FRONT) | ΔT (m) | RRA (rad) | mean training pose ΔT (m) | RRA (rad) |",
+             "|---|---|---|---|---|"]
+    for name in CAMERA_NAMES[1:]:
+        lines.append(f"| {name} | {val[f'{name}_dT']:.3f} | {val[f'{name}_rra_rad']:.4f} | "
+                     f"{val[f'{name}_mean_pose_dT']:.3f} | {val[f'{name}_mean_pose_rra_rad']:.4f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="pretrain", help="config name under experiments/configs or a .py path")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. num_steps=500 or heads.features=64")
+    parser.add_argument("--run-dir", default=None, help="run folder (default runs/<config name>)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)
+
+    t0 = time.perf_counter()
+    cfg = override(configs.load(args.config, pt.PretrainConfig), args.set)
+    cfg.validate()
+    ensure_dense_dataset(cfg)
+    run_dir = args.run_dir or os.path.join("runs", cfg.name)
+    model_cfg = cfg.model_config()
+    out_hw = output_size(model_cfg, cfg.heads)
+    frames = pt.load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
+    val_frames = pt.load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
+    log.info("loaded %d training and %d validation frames in %.0f s", len(frames["images"]),
+             len(val_frames["images"]), time.perf_counter() - t0)
+    state, val = pt.pretrain(cfg, run_dir, frames, val_frames)
+    pred = pt.predict_frames(state.params, state.spec, val_frames["images"][:1])
+    png = os.path.join(run_dir, "val_predictions.png")
+    prediction_png(png, val_frames, pred, 0)
+    print(f"\n{cfg.name}: {cfg.num_steps} steps on {len(frames['images'])} training frames of {cfg.data_root}; "
+          f"split '{cfg.val_split}' ({len(val_frames['images'])} frames)\n")
+    print(summary_table(val))
+    print(f"\nwrote {run_dir}/checkpoints, {run_dir}/pretrain_metrics.json, {png}")
+    print(f"pretraining {val['train_seconds'] / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min")
+    print(json.dumps({k: v for k, v in val.items() if k != "seg_iou"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

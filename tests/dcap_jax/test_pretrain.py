@@ -1,0 +1,160 @@
+"""Encoder pretraining on dense simulator labels, and loading it into dCAP (dcap_jax/pretrain.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from articulated_sim.nuscenes import export, synthetic
+from dcap_jax import configs, data
+from dcap_jax import pretrain as pt
+from dcap_jax import train as tr
+from dcap_jax.models.geometry_heads import output_size
+from dcap_jax.stt4at import geometry as geo
+
+IMAGE = (16, 32)
+MODEL = {"image_size": list(IMAGE), "patch_size": 8, "iterations": 1}
+PCFG = pt.PretrainConfig(model=MODEL, heads=pt.HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2,
+                         num_steps=4, warmup_steps=1, log_every=2, grad_scales=2)
+
+
+@pytest.fixture(scope="module")
+def dense_export(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("dense"))
+    synthetic.write_synthetic_dataset(root, num_scenes=3, num_frames=4, dense=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def pretrained(dense_export, tmp_path_factory):
+    run = tmp_path_factory.mktemp("pre") / "run"
+    state, val = pt.pretrain(dataclasses.replace(PCFG, data_root=dense_export), run)
+    return run, state, val
+
+
+def test_dense_export_round_trips(dense_export):
+    scene = data.split_scenes(dense_export, "train")[0]
+    with np.load(f"{dense_export}/samples/{scene}/{export.DENSE_FILE}") as z:
+        assert {k: z[k].dtype for k in z.files} == export.DENSE_FIELDS
+        truth = synthetic.synthetic_dense(4, 32, 24)
+        np.testing.assert_allclose(z["depth"], truth["depth"], rtol=1e-3)
+        np.testing.assert_array_equal(z["seg"], truth["seg"])
+
+
+def test_load_frames_reads_the_split_and_poses_in_cam_front(dense_export):
+    cfg = PCFG.model_config()
+    hw = output_size(cfg, PCFG.heads)
+    frames = pt.load_frames(dense_export, "train", cfg.image_size, hw)
+    n_train = len(data.make_source(dense_export, "train", IMAGE))
+    assert frames["images"].shape == (n_train, 6) + IMAGE + (3,)
+    assert frames["depth"].shape == frames["seg"].shape == (n_train, 6) + hw
+    # Sky rows carry no depth; ground depth grows towards the horizon (row 0 of the ground is farthest).
+    assert np.all(frames["depth"][:, :, 0] == 0) and np.all(frames["seg"][:, :, 0] == 0)
+    assert np.all(np.diff(frames["depth"][:, :, 1:, 0], axis=-1) < 0)
+    np.testing.assert_allclose(frames["T_front_cam"][:, 0], np.tile(np.eye(4), (n_train, 1, 1)), atol=1e-9)
+    src = data.make_source(dense_export, "train", IMAGE)
+    np.testing.assert_allclose(frames["T_front_cam"][:, 3], np.stack([src[i]["T_front_rear"][-1]
+                                                                      for i in range(n_train)]), atol=1e-4)
+
+
+def test_export_without_dense_labels_is_named(tmp_path):
+    root = str(tmp_path / "plain")
+    synthetic.write_synthetic_dataset(root, num_scenes=2, num_frames=3)
+    with pytest.raises(FileNotFoundError, match="--dense"):
+        pt.load_frames(root, "train", IMAGE, (4, 8))
+
+
+def test_pretraining_never_reads_val_or_test_for_training():
+    with pytest.raises(ValueError, match="training split only"):
+        dataclasses.replace(PCFG, split="val").validate()
+
+
+def test_losses_follow_vggt():
+    q = jnp.array([[[0.0, 0.0, 0.0, 0.1, 0.99, 0.0, 0.0]]])
+    q = q.at[..., 3:].set(q[..., 3:] / jnp.linalg.norm(q[..., 3:]))
+    target = q.at[..., :3].set(jnp.array([5.0, 0.0, 0.0]))
+    flipped = q.at[..., 3:].multiply(-1.0)
+    # Translation in units of pose_scale; q and -q are the same rotation.
+    assert float(pt.camera_loss(q, target, 10.0)[1]["loss_T"]) == pytest.approx(0.5 / 3)
+    assert float(pt.camera_loss(flipped, target, 10.0)[0]) == pytest.approx(float(pt.camera_loss(q, target, 10.0)[0]))
+    gt = jnp.tile(jnp.linspace(1.0, 30.0, 8)[None, None, :, None], (1, 1, 1, 6))
+    mask = jnp.ones((1, 8, 6))
+    # A constant error has no gradient; a noisy one does.
+    assert float(pt.gradient_loss(jnp.full((1, 8, 6), 0.3), mask, 3)) == 0.0
+    assert float(pt.gradient_loss(jnp.asarray(np.random.default_rng(0).normal(size=(1, 8, 6))), mask, 3)) > 0.1
+    spec = pt.PretrainSpec.of(PCFG)
+    conf = jnp.full(gt.shape, 2.0)
+    exact, aux = pt.depth_loss(gt / spec.pose_scale, conf, gt, spec)
+    assert float(aux["loss_reg_depth"]) == 0.0 and float(exact) == pytest.approx(-0.2 * np.log(2.0))
+    # Sky pixels (gt 0) are not scored.
+    sky = gt.at[..., :2, :].set(0.0)
+    assert float(pt.depth_loss(gt / spec.pose_scale, conf, sky, spec)[1]["loss_reg_depth"]) == 0.0
+
+
+def test_pretraining_learns_and_writes_a_checkpoint(pretrained):
+    run, state, val = pretrained
+    assert int(state.step) == PCFG.num_steps
+    restored = pt.restore(run)
+    for a, b in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert (run / "pretrain_metrics.json").is_file()
+    assert 0.0 <= val["seg_miou"] <= 1.0 and np.isfinite(val["depth_abs_rel"])
+    with pytest.raises(FileExistsError, match="new run folder"):
+        pt.save(run, state, PCFG, val, [])
+
+
+def test_pretrained_encoder_loads_frozen_and_fine_tuned(pretrained, dense_export, tmp_path):
+    run, state, _ = pretrained
+    enc = state.params["params"]["encoder"]
+    cfg = configs.TrainConfig(name="pre", model={**MODEL, "pose_head": "free"}, batch_size=2, num_epochs=1,
+                              log_every=1, keep_last=1, pretrained_encoder=str(run))
+    src = data.SyntheticSource(4, 2, IMAGE, seed=0)
+    for frozen in (True, False):
+        c = dataclasses.replace(cfg, model={**cfg.model, "frozen_encoder": frozen})
+        result = tr.train(c, tmp_path / f"frozen_{frozen}", train_source=src, progress=False)
+        after = result.state.params["params"]["encoder"]
+        same = [np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(enc),
+                                                                               jax.tree.leaves(after))]
+        assert all(same) if frozen else not all(same)
+    # The predictions differ from a random encoder's: the weights were really swapped in.
+    rand = tr.train(dataclasses.replace(cfg, pretrained_encoder=""), tmp_path / "random", train_source=src,
+                    progress=False)
+    assert not np.array_equal(np.asarray(jax.tree.leaves(rand.state.params["params"]["encoder"])[0]),
+                              np.asarray(jax.tree.leaves(enc)[0]))
+
+
+def test_missing_checkpoint_names_make_pretrain(tmp_path):
+    cfg = configs.TrainConfig(model=MODEL, batch_size=2, num_epochs=1, pretrained_encoder=str(tmp_path / "nope"))
+    with pytest.raises(FileNotFoundError, match="make pretrain"):
+        tr.train(cfg, tmp_path / "run", train_source=data.SyntheticSource(4, 2, IMAGE), progress=False)
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_mismatched_encoder_is_refused_with_both_shapes(pretrained, tmp_path):
+    run, state, _ = pretrained
+    width = state.spec.model.enc_width
+    cfg = configs.TrainConfig(model={**MODEL, "enc_width": 2 * width}, batch_size=2, num_epochs=1,
+                              pretrained_encoder=str(run))
+    with pytest.raises(ValueError) as err:
+        tr.train(cfg, tmp_path / "run", train_source=data.SyntheticSource(4, 2, IMAGE), progress=False)
+    msg = str(err.value)
+    assert f"checkpoint (2, 1, {width}), config (2, 1, {2 * width})" in msg
+    assert f"enc_width={width}" in msg and f"enc_width={2 * width}" in msg
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_mean_pose_is_a_rotation_and_averages_translation():
+    rng = np.random.default_rng(0)
+    R = np.asarray(geo.axis_angle_to_quat(jnp.asarray(rng.normal(0, 0.05, (10, 2, 3)))))
+    T = np.tile(np.eye(4), (10, 2, 1, 1))
+    T[..., :3, :3] = np.asarray(geo.quat_to_mat(jnp.asarray(R)))
+    T[..., :3, 3] = rng.normal(size=(10, 2, 3))
+    m = pt.mean_pose(T)
+    np.testing.assert_allclose(m[:, :3, :3] @ np.swapaxes(m[:, :3, :3], -1, -2), np.tile(np.eye(3), (2, 1, 1)),
+                               atol=1e-9)
+    np.testing.assert_allclose(m[:, :3, 3], T[..., :3, 3].mean(0))
+    assert np.all(np.linalg.det(m[:, :3, :3]) > 0)
