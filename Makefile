@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp
 
-.PHONY: train test lint eval bench bench-sim dataset montage params-table detection clean-venv
+.PHONY: train pretrain test lint eval bench bench-sim dataset montage params-table detection clean-venv
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,11 @@ $(STAMP): pyproject.toml
 
 train: $(STAMP)
 	$(PY) -m experiments.train
+
+# The encoder pretrained on simulator depth, classes and camera poses (data/default_dense, generated
+# when missing) -> runs/pretrain; train on it with --set pretrained_encoder=runs/pretrain.
+pretrain: $(STAMP)
+	$(PY) -m experiments.pretrain
 
 RUN ?= runs/default
 eval: $(STAMP)

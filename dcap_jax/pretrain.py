@@ -30,6 +30,7 @@ names it; :func:`load_encoder_params` checks it against the dCAP config and retu
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -208,10 +209,16 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
             dense_of = {si: (d0[:, :, rr][:, :, :, cc].astype(np.float32), s0[:, :, rr][:, :, :, cc].astype(np.int32))}
         f = int(index.frame_index[g])
         depth[k], seg[k] = dense_of[si][0][f], dense_of[si][1][f]
-        for c, p in enumerate(index.image_paths[g]):
-            with Image.open(p) as im:
-                im = im.convert("RGB")
-                images[k, c] = np.asarray(im.resize((W, H), Image.BILINEAR) if im.size != (W, H) else im)
+
+    def decode(kc: tuple[int, int]) -> None:
+        k, c = kc
+        with Image.open(index.image_paths[rows[k], c]) as im:
+            im = im.convert("RGB")
+            images[k, c] = np.asarray(im.resize((W, H), Image.BILINEAR) if im.size != (W, H) else im)
+
+    # PIL decodes and resizes without the GIL: threads use every core.
+    with concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        list(pool.map(decode, [(k, c) for k in range(rows.size) for c in range(6)]))
     T_tc = index.T_tractor_cam[rows]
     with jax.enable_x64(True):
         T_front_cam = np.asarray(geo.relative(jnp.asarray(T_tc[:, :1]), jnp.asarray(T_tc)))

@@ -58,8 +58,7 @@ def prediction_png(path: str, frames: dict, pred: dict, i: int) -> None:
 def summary_table(val: dict) -> str:
     lines = [f"depth abs-rel {val['depth_abs_rel']:.3f}, delta<1.25 {val['depth_delta1']:.3f}; "
              f"segmentation mIoU {val['seg_miou']:.3f} (pixel accuracy {val['seg_pixel_acc']:.3f}); "
-             f"IoU tractor {val['seg_iou'][SEG_CLASSES.index('tractor')]}, "
-             f"trailer {val['seg_iou'][SEG_CLASSES.index('trailer')]}",
+             f"IoU tractor {val['seg_iou'][SEG_CLASSES.index('tractor')]:.3f}",
              "", "| Camera (in CAM_FRONT) | ΔT (m) | RRA (rad) | mean training pose ΔT (m) | RRA (rad) |",
              "|---|---|---|---|---|"]
     for name in CAMERA_NAMES[1:]:
@@ -68,12 +67,50 @@ def summary_table(val: dict) -> str:
     return "\n".join(lines)
 
 
+def record_table(path: str, cfg: pt.PretrainConfig, val_frames: dict, pred: dict, val: dict, T_mean: np.ndarray,
+                 command: str, date: str) -> dict:
+    """Write ``pretrain_<data>_<split>`` into ``path`` (docs/results.json): CAM_BACK's pose from the
+    pretrained camera head against the training mean pose, the dense figures as notes."""
+    from dcap_jax import metrics
+    from experiments import results_doc
+
+    c = CAMERA_NAMES.index("CAM_BACK")
+    gt = val_frames["T_front_cam"][:, c]
+    rows = {"Camera head on the pretrained encoder (CAM_BACK in CAM_FRONT)":
+            metrics.summarize(metrics.pose_errors(pred["T_front_cam"][:, c], gt)),
+            "Mean training pose of CAM_BACK (all trailer types)":
+            metrics.summarize(metrics.pose_errors(np.broadcast_to(T_mean[c], gt.shape), gt))}
+    def iou(name: str) -> str:
+        v = val["seg_iou"][SEG_CLASSES.index(name)]
+        return "- (in no validation pixel, true or predicted)" if v is None else f"{v:.3f}"
+
+    notes = [f"Depth (pixels with a surface, {val_frames['depth'].shape[2]} x {val_frames['depth'].shape[3]} maps): "
+             f"abs-rel {val['depth_abs_rel']:.3f}, delta < 1.25 {val['depth_delta1']:.3f}.",
+             f"Segmentation: mIoU {val['seg_miou']:.3f} over the classes present, pixel accuracy "
+             f"{val['seg_pixel_acc']:.3f}; IoU tractor {iou('tractor')}, trailer {iou('trailer')}.",
+             "Other cameras, ΔT m / RRA rad (mean training pose in brackets): " + "; ".join(
+                 f"{n} {val[f'{n}_dT']:.2f} / {val[f'{n}_rra_rad']:.3f} ({val[f'{n}_mean_pose_dT']:.2f} / "
+                 f"{val[f'{n}_mean_pose_rra_rad']:.3f})" for n in CAMERA_NAMES[1:] if n != "CAM_BACK") + ".",
+             f"Pretraining: {cfg.num_steps} steps of {cfg.batch_size} frames x 6 cameras, "
+             f"{val['train_seconds'] / 60:.1f} min of training on the shared CPU."]
+    table = results_doc.make_table(
+        f"pretrain_{os.path.basename(cfg.data_root.rstrip('/'))}_{cfg.val_split}",
+        "Encoder pretraining on simulator supervision: its own validation figures", rows, split=cfg.val_split,
+        data=cfg.data_root, command=command, date=date, notes=notes)
+    results_doc.record(path, table)
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="pretrain", help="config name under experiments/configs or a .py path")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. num_steps=500 or heads.features=64")
     parser.add_argument("--run-dir", default=None, help="run folder (default runs/<config name>)")
+    parser.add_argument("--score-only", action="store_true",
+                        help="do not train: score the checkpoint already in --run-dir on the val split")
+    parser.add_argument("--record", help="results file (docs/results.json) to write the val table into")
+    parser.add_argument("--date", default=time.strftime("%Y-%m-%d", time.gmtime()), help="date of the --record table")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -89,10 +126,23 @@ def main(argv: list[str] | None = None) -> int:
     val_frames = pt.load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
     log.info("loaded %d training and %d validation frames in %.0f s", len(frames["images"]),
              len(val_frames["images"]), time.perf_counter() - t0)
-    state, val = pt.pretrain(cfg, run_dir, frames, val_frames)
-    pred = pt.predict_frames(state.params, state.spec, val_frames["images"][:1])
+    if args.score_only:
+        state = pt.restore(run_dir)
+        with open(os.path.join(run_dir, "pretrain_metrics.json")) as f:
+            train_s = json.load(f)["val"]["train_seconds"]
+        pred = pt.predict_frames(state.params, state.spec, val_frames["images"])
+        val = pt.dense_metrics(pred, val_frames, cfg.heads.num_classes, pt.mean_pose(frames["T_front_cam"]))
+        val["train_seconds"] = train_s
+    else:
+        state, val = pt.pretrain(cfg, run_dir, frames, val_frames)
+        pred = pt.predict_frames(state.params, state.spec, val_frames["images"])
     png = os.path.join(run_dir, "val_predictions.png")
     prediction_png(png, val_frames, pred, 0)
+    if args.record:
+        command = "python -m experiments.pretrain " + " ".join(
+            [f"--config {args.config}"] * (args.config != "pretrain") + [f"--set {a}" for a in args.set])
+        record_table(args.record, cfg, val_frames, pred, val, pt.mean_pose(frames["T_front_cam"]), command.strip(),
+                     args.date)
     print(f"\n{cfg.name}: {cfg.num_steps} steps on {len(frames['images'])} training frames of {cfg.data_root}; "
           f"split '{cfg.val_split}' ({len(val_frames['images'])} frames)\n")
     print(summary_table(val))

@@ -30,7 +30,7 @@ def get_config() -> PretrainConfig:
         model={},
         data_root="data/default_dense",
         batch_size=8,
-        num_steps=1500,
+        num_steps=1000,
         learning_rate=1e-3,
         warmup_steps=100,
         log_every=100,
