@@ -52,7 +52,9 @@ def prediction_png(path: str, frames: dict, pred: dict, i: int) -> None:
                  viz.colorize_seg(frames["seg"][i, c]), viz.colorize_seg(pred["seg"][i, c])]
         rows.append(np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0))) for t in tiles], axis=1))
     img = np.concatenate(rows, axis=0)
-    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(path)
+    tmp = f"{path}.tmp"
+    Image.fromarray(img).resize((img.shape[1] * 4, img.shape[0] * 4), Image.NEAREST).save(tmp, format="PNG")
+    os.replace(tmp, path)
 
 
 def summary_table(val: dict) -> str:
