@@ -158,3 +158,29 @@ def test_mean_pose_is_a_rotation_and_averages_translation():
                                atol=1e-9)
     np.testing.assert_allclose(m[:, :3, 3], T[..., :3, 3].mean(0))
     assert np.all(np.linalg.det(m[:, :3, :3]) > 0)
+
+
+def test_make_pretrain_script_writes_checkpoint_png_and_table(dense_export, tmp_path, capsys):
+    from PIL import Image
+
+    from experiments import pretrain as script
+    from experiments import results_doc
+
+    cfg_file = tmp_path / "tiny_pretrain.py"
+    cfg_file.write_text(
+        "from dcap_jax.pretrain import HeadsConfig, PretrainConfig\n"
+        f"def get_config():\n    return PretrainConfig(name='t', model={MODEL!r}, data_root={dense_export!r}, "
+        "heads=HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2, num_steps=2, warmup_steps=1, "
+        "grad_scales=2)\n")
+    run, results = tmp_path / "run", tmp_path / "results.json"
+    assert script.main(["--config", str(cfg_file), "--run-dir", str(run), "--record", str(results)]) == 0
+    assert "depth abs-rel" in capsys.readouterr().out
+    png = np.asarray(Image.open(run / "val_predictions.png"))
+    assert png.shape[0] == 6 * (4 + 2) * 4 and png.std() > 0  # six camera rows of 4 x 8 maps, 4x enlarged
+    table = results_doc.load(results)["tables"][0]
+    assert table["split"] == "val" and [r["n"] for r in table["rows"]] == [len(data.make_source(dense_export, "val",
+                                                                                                 IMAGE))] * 2
+    # Scoring the saved checkpoint again gives the same figures.
+    assert script.main(["--config", str(cfg_file), "--run-dir", str(run), "--score-only", "--record",
+                        str(results)]) == 0
+    assert results_doc.load(results)["tables"][0]["rows"] == table["rows"]
