@@ -184,3 +184,15 @@ def test_make_pretrain_script_writes_checkpoint_png_and_table(dense_export, tmp_
     assert script.main(["--config", str(cfg_file), "--run-dir", str(run), "--score-only", "--record",
                         str(results)]) == 0
     assert results_doc.load(results)["tables"][0]["rows"] == table["rows"]
+
+
+def test_make_pretrain_config_fits_the_default_config_encoder():
+    from experiments import configs as experiment_configs
+    from experiments.configs import pretrain as module
+
+    cfg = experiment_configs.load("pretrain", pt.PretrainConfig)
+    assert "Run" in module.__doc__ and "make pretrain" in module.__doc__ and "Expect" in module.__doc__
+    default = experiment_configs.load("default").model_config()
+    assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(default)
+    with pytest.raises(ValueError, match="not PretrainConfig"):
+        experiment_configs.load("default", pt.PretrainConfig)
