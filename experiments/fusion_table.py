@@ -19,7 +19,9 @@ A baseline that turns NaN (the GNSS filters do not bridge an outage) is scored o
 still gives a pose, and the ``n`` column says how many.
 
 Camera scenarios also get the detector's table (:func:`fusion.camera_health` against the
-manifest's fault frames). Writes ``fusion_table.md`` and ``fusion_table.json`` under ``--out``.
+manifest's fault frames). Writes ``fusion_table.md``, ``fusion_table.json`` and, per scenario,
+``predictions_<scenario>.npz`` (every row's poses, the format of ``experiments.pose_table``: what
+``experiments.detection_table --predictions`` reads) under ``--out``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import logging
 import os
 import sys
 import time
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -39,6 +42,7 @@ from articulated_sim import faults
 from dcap_jax import metrics
 from dcap_jax.baselines import fusion, runner
 from dcap_jax.stt4at import reader, rig
+from experiments.pose_table import save_predictions
 
 FUSED = "Fused (odometry + GNSS)"
 DCAP = "dCAP alone"
@@ -301,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
             entry["dcap_file"] = dcap_file
         results[scenario] = entry
         md += scenario_markdown(scenario, entry, summ, len(gt))
+        # Every row's poses in experiments.pose_table's format: the detection table's --predictions.
+        os.makedirs(args.out, exist_ok=True)
+        save_predictions(Path(args.out) / f"predictions_{scenario}.npz", {"split": sp, "pred": pred, "valid": valid})
     header = [(f"Fault tables: split '{args.split}' of {args.data}, fault seed {args.seed}, "
                f"{len(train.scenes)} training scenes for tuning; {time.time() - t0:.0f} s."), "",
               ("dCAP rows from " + args.dcap if args.dcap else
