@@ -7,6 +7,7 @@ CLI::
     python -m articulated_sim.dataset --preset paper --out data/stt4at     # the paper's 87 scenes at 1600x900
     python -m articulated_sim.dataset --preset mini --out data/m2 --scenes 4 --width 224 --height 128 --workers 2
     python -m articulated_sim.dataset --out data/default_dense --dense    # + depth/class/instance (make pretrain)
+    python -m articulated_sim.dataset --rig mirror --out data/default_mirror  # 8 cameras: + 2 mirror cameras
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
@@ -14,8 +15,9 @@ Pipeline: the scenarios of every scene are sampled up front with the paper's man
 (``vmap`` over scenarios, ``lax.scan`` over frames); each scene is then handed to one of
 ``--workers`` spawned processes, which lays out its agents on the lanes of its town (built here
 around the maneuver's path), cuts the exported clip of ``frames`` frames around the maneuver,
-renders six camera images (batched over frames and cameras), a LiDAR sweep and two GNSS-IMU units
-and the tractor's wheel odometry per frame, and writes it with :mod:`articulated_sim.nuscenes.export`.
+renders the rig's camera images (six, or eight with ``--rig mirror``; batched over frames and
+cameras), a LiDAR sweep and two GNSS-IMU units and the tractor's wheel odometry per frame, and
+writes it with :mod:`articulated_sim.nuscenes.export`.
 
 Splits (``splits.json``): every scene of ``test_towns`` towns (drawn from the seed) is the test
 split, towns train and val never see; the rest gets the paper's random 8:2 sequence split, or
@@ -100,6 +102,7 @@ class DatasetConfig:
     renderer: str = "mujoco"
     test_towns: int = 2  # towns held out for the test split (their scenes are test, never train/val)
     dense: bool = False  # also write per-pixel depth, class and instance (samples/<scene>/dense.npz)
+    rig: str = "paper"  # camera layout (dcap_jax.stt4at.rig.RIGS): the paper's six, or "mirror" (eight)
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -138,7 +141,7 @@ class DatasetConfig:
                              "towns (0: no test split)")
 
     def camera_config(self):
-        return dataclasses.replace(truck.TruckConfig().camera, width=self.width, height=self.height)
+        return dataclasses.replace(truck.TruckConfig().camera, width=self.width, height=self.height, rig=self.rig)
 
     def frames_per_scene(self) -> list[int]:
         base, extra = divmod(self.frames, self.scenes)
@@ -203,7 +206,7 @@ RENDER_FRAMES = 4  # frames per render call: a fixed batch shape, compiled once 
 
 def _render_clip(static: types.Geoms, dyn: types.Geoms, T_world_cam: np.ndarray, K: np.ndarray, width: int,
                  height: int, renderer: str = "mujoco") -> dict[str, np.ndarray]:
-    """``rgb (T, 6, H, W, 3)`` uint8, ``depth``, ``seg`` and ``instance`` ``(T, 6, H, W)`` of a clip
+    """``rgb (T, S, H, W, 3)`` uint8, ``depth``, ``seg`` and ``instance`` ``(T, S, H, W)`` of a clip
     (the contract of :func:`render.render`; jit: in fixed-size frame chunks)."""
     if renderer == "mujoco":
         return raster.render_clip(static, dyn, T_world_cam, K, width, height)
@@ -252,7 +255,7 @@ def _visibility(instance: np.ndarray, T_world_cam: np.ndarray, K: np.ndarray, tr
                       s[..., None] * local[..., 0] + c[..., None] * local[..., 1],
                       np.broadcast_to(local[..., 2], (T, A, 27))], -1) + center[:, :, None]
     seen = np.zeros((T, A, 27), bool)
-    for cam in range(6):
+    for cam in range(T_world_cam.shape[1]):
         T_cw = np.linalg.inv(T_world_cam[:, cam])
         pc = np.einsum("tij,tapj->tapi", T_cw[:, :3, :3], world) + T_cw[:, None, None, :3, 3]
         z = pc[..., 2]
@@ -317,8 +320,8 @@ def pack_static(geoms: types.Geoms, slots: dict[int, int]) -> types.Geoms:
 
 
 @functools.lru_cache(maxsize=4)
-def _model(trailer_type: str, width: int, height: int) -> truck.TruckModel:
-    cam = dataclasses.replace(truck.TruckConfig().camera, width=width, height=height)
+def _model(trailer_type: str, width: int, height: int, rig: str = "paper") -> truck.TruckModel:
+    cam = dataclasses.replace(truck.TruckConfig().camera, width=width, height=height, rig=rig)
     return truck.make_model(truck.TruckConfig(trailer_type=trailer_type, camera=cam))
 
 
@@ -451,7 +454,8 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
         del cfg_json["dense"]
     if os.path.isfile(config_path):
         with open(config_path) as f:
-            old = json.load(f)
+            # Folders written before the rig field existed hold the paper's rig.
+            old = {"rig": "paper"} | json.load(f)
         if old != json.loads(json.dumps(cfg_json)):
             raise ValueError(f"{out} was generated with another configuration ({config_path}); use a new --out")
     else:
@@ -489,7 +493,7 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
                 padded = idx + [idx[-1]] * (cfg.rollout_chunk - len(idx))
                 batch = jax.tree.map(lambda x: x[np.asarray(padded)], sc)
                 keys = jnp.stack([_scene_keys(cfg.seed, i)["rollout"] for i in padded])
-                model = _model(tt, cfg.width, cfg.height)
+                model = _model(tt, cfg.width, cfg.height, cfg.rig)
                 trajs = jax.device_get(rollout.rollout_batch(model, batch, keys))
                 if town_list is None:
                     town_list = [f.result() for f in town_jobs]
@@ -607,7 +611,7 @@ def plan_stats(cfg: DatasetConfig, progress: bool = True) -> dict:
         padded = idx + [idx[-1]] * (cfg.rollout_chunk - len(idx))
         batch = jax.tree.map(lambda x: x[np.asarray(padded)], sc)
         keys = jnp.stack([_scene_keys(cfg.seed, i)["rollout"] for i in padded])
-        trajs = jax.device_get(rollout.rollout_batch(_model(tt, cfg.width, cfg.height), batch, keys))
+        trajs = jax.device_get(rollout.rollout_batch(_model(tt, cfg.width, cfg.height, cfg.rig), batch, keys))
         for j, i in enumerate(idx):
             start = _clip_start(_take(sc, i), lengths[i])
             art.append(np.asarray(trajs.articulation[j, start : start + lengths[i]]))
@@ -689,7 +693,7 @@ def write_stats(root: str | None, out_dir: str | None = None, st: dict | None = 
 def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
     cfg = PRESETS[args.preset]
     over = {}
-    for field in ("scenes", "frames", "width", "height", "seed", "duration", "renderer"):
+    for field in ("scenes", "frames", "width", "height", "seed", "duration", "renderer", "rig"):
         if getattr(args, field, None) is not None:
             over[field] = getattr(args, field)
     if args.scenes is not None and args.frames is None:
@@ -735,6 +739,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float, help="simulated seconds per scene")
     p.add_argument("--renderer", choices=RENDERERS, help="camera backend (default mujoco: MuJoCo's rasterizer)")
+    p.add_argument("--rig", choices=sorted(types.RIGS),
+                   help="camera layout: paper (the paper's six, default) or mirror (plus two cab-mounted "
+                        "mirror-replacement cameras looking back along the trailer; docs/dataset.md)")
     p.add_argument("--towns", help=f"comma-separated subset of {','.join(towns.TOWN_NAMES)}")
     p.add_argument("--trailer-types", dest="trailer_types",
                    help=f"comma-separated subset of {','.join(truck.TRAILER_TYPE_NAMES)}")

@@ -15,7 +15,7 @@ Per sample it draws:
     payload, so a heavier trailer sits lower: the load effect on the inter-rig pose). MuJoCo's
     derived constants (invweight, subtree mass) keep their nominal values: they only scale the
     constraint regularization;
-  * small camera-mount errors (position and rotation) applied to all six mounts, in both the rig
+  * small camera-mount errors (position and rotation) applied to every camera mount, in both the rig
     (the ground truth used by the rollout) and the MJX cameras.
 
 ``model_v.cfg`` and ``model_v.mj_model`` stay those of the input model; per-sample dimensions are
@@ -58,10 +58,10 @@ class RandomizeConfig:
             raise ValueError("mount noise standard deviations must be non-negative")
 
 
-@functools.partial(jax.jit, static_argnames=("n_types",))
-def _draws(keys: jax.Array, n_types: int, payload_lo: float, payload_hi: float, pos_std: float, rot_std: float
-           ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Per key: trailer type index (), payload (), and six mount perturbations (6, 4, 4).
+@functools.partial(jax.jit, static_argnames=("n_types", "n_cams"))
+def _draws(keys: jax.Array, n_types: int, payload_lo: float, payload_hi: float, pos_std: float, rot_std: float,
+           n_cams: int = 6) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per key: trailer type index (), payload (), and one mount perturbation per camera (S, 4, 4).
 
     The perturbation is applied on the camera side, ``T_vehicle_cam @ dT``. One compiled call,
     so that randomizing a batch costs no eager op-by-op compilation.
@@ -69,9 +69,9 @@ def _draws(keys: jax.Array, n_types: int, payload_lo: float, payload_hi: float, 
 
     def one(key):
         kt, kl, kp, kr = jax.random.split(key, 4)
-        rot = jax.random.normal(kr, (6, 3)) * rot_std
+        rot = jax.random.normal(kr, (n_cams, 3)) * rot_std
         dT = geometry.se3(geometry.quat_to_mat(geometry.axis_angle_to_quat(rot)),
-                          jax.random.normal(kp, (6, 3)) * pos_std)
+                          jax.random.normal(kp, (n_cams, 3)) * pos_std)
         return (jax.random.randint(kt, (), 0, n_types),
                 jax.random.uniform(kl, (), minval=payload_lo, maxval=payload_hi), dT)
 
@@ -100,8 +100,9 @@ def domain_randomize(model: TruckModel, keys: jax.Array, rcfg: RandomizeConfig =
     n = keys.shape[0]
     variants = [make_model(dataclasses.replace(model.cfg, trailer_type=t)) for t in rcfg.trailer_types]
     lo, hi = rcfg.payload_range
+    layout = types.get_rig(model.rig.layout)
     type_idx, payload, noise = jax.device_get(_draws(keys, len(variants), lo, hi, rcfg.mount_pos_std,
-                                                     float(np.radians(rcfg.mount_rot_std_deg))))
+                                                     float(np.radians(rcfg.mount_rot_std_deg)), layout.num_cams))
     leaves, treedef = jax.tree.flatten(model)
     variant_leaves = [jax.tree.leaves(v) for v in variants]
 
@@ -130,18 +131,19 @@ def domain_randomize(model: TruckModel, keys: jax.Array, rcfg: RandomizeConfig =
     body_mass[:, ix.trailer_body] = new_mass
 
     rig, rax = model_v.rig, in_axes.rig
-    cab, rear = list(types.TRACTOR_CAMS), list(types.TRAILER_CAMS)
+    cab, rear = list(layout.tractor_cams), list(layout.trailer_cams)
     T_tc = batch(rig.T_tractor_cam, rax.T_tractor_cam)
     T_rc = batch(rig.T_trailer_cam, rax.T_trailer_cam)
     T_tc[:, cab] = T_tc[:, cab] @ noise[:, cab]
     T_rc[:, rear] = T_rc[:, rear] @ noise[:, rear]
-    # MJX cameras: cab cameras live in the tractor body (= tractor frame); the rear ones in the
-    # trailer body, whose frame sits at the kingpin, L2 ahead of and h5 above the trailer frame.
+    # MJX cameras (MuJoCo orders them by body: the cab's, then the trailer's): cab cameras live in the
+    # tractor body (= tractor frame); the rear ones in the trailer body, whose frame sits at the
+    # kingpin, L2 ahead of and h5 above the trailer frame.
     L2 = batch(model_v.dims.kingpin_to_axle, in_axes.dims.kingpin_to_axle)
     T_cam = np.concatenate([T_tc[:, cab], T_rc[:, rear]], axis=1)
     cam_pos = T_cam[..., :3, 3].copy()
-    cam_pos[:, 3:, 0] -= L2[:, None]
-    cam_pos[:, 3:, 2] -= float(model_v.dims.fifth_wheel_height)
+    cam_pos[:, len(cab):, 0] -= L2[:, None]
+    cam_pos[:, len(cab):, 2] -= float(model_v.dims.fifth_wheel_height)
     cam_quat = _mj_quat(T_cam[..., :3, :3] @ np.diag([1.0, -1.0, -1.0]))
 
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731

@@ -1,17 +1,19 @@
-"""The six-camera rig: intrinsics and the fixed mounts on the cab and on the trailer rear.
+"""The camera rig: intrinsics and the fixed mounts on the cab and on the trailer rear.
 
 Usage::
 
     from articulated_sim.sensors import CameraConfig, make_camera_rig, camera_poses
     rig = make_camera_rig(camera_cfg, T_tractor_cab, T_trailer_rear)   # types.CameraRig
-    T_world_cam = camera_poses(rig, T_world_tractor, T_world_trailer)   # (..., 6, 4, 4)
+    T_world_cam = camera_poses(rig, T_world_tractor, T_world_trailer)   # (..., S, 4, 4)
     T_back_backleft, T_back_backright = rear_rig_transforms(rig)        # (4, 4) each
 
 Cameras follow the OpenCV convention (x right, y down, z forward). A mount is described by a
 position in its vehicle frame, a heading (0 = looking along the vehicle's +x, positive to the
 left) and a downward pitch (:func:`mount_pose`); where they sit on the truck is the truck's
 business (``truck.camera_mounts``). The paper's sensor table: 1600x900 px, 110 deg horizontal
-FOV; the default here is a small 112x64 image so that CPU rendering stays cheap.
+FOV; the default here is a small 112x64 image so that CPU rendering stays cheap. ``rig`` picks
+the layout (``dcap_jax.stt4at.rig.RIGS``): the paper's six cameras, or ``"mirror"``, which adds
+two mirror-replacement cameras on the cab (``mirror_*`` fields) with their own field of view.
 LiDAR and GNSS-IMU live in ``lidar.py`` / ``gnss.py``.
 """
 
@@ -36,10 +38,12 @@ _R_FORWARD_CV = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
-    """Image size, field of view and mount layout of the six cameras.
+    """Image size, field of view, rig preset and mount layout of the cameras.
 
     Heights are above the ground; ``side_yaw_deg`` is the heading of the front-left camera
-    (front-right mirrors it) and ``rear_side_yaw_deg`` that of the rear-left camera.
+    (front-right mirrors it) and ``rear_side_yaw_deg`` that of the rear-left camera. The
+    ``mirror_*`` fields place the mirror rig's two extra cameras: ``mirror_yaw_out_deg`` turns the
+    left one from straight back towards the left (the right one mirrors it).
     """
 
     width: int = 112
@@ -54,6 +58,16 @@ class CameraConfig:
     rear_height: float = 3.9
     rear_pitch_deg: float = 10.0
     rear_side_yaw_deg: float = 110.0
+    rig: str = "paper"
+    # Mirror-replacement cameras (MAN OptiView, Mercedes-Benz MirrorCam): on arms at the top of the
+    # cab's front corners, 30 cm outside the cab and so ~25 cm outside the trailer's flank, looking
+    # back along it with a wide-angle lens (their class IV "wide-angle mirror" view).
+    mirror_height: float = 2.95
+    mirror_setback: float = 0.35  # behind the cab front
+    mirror_arm: float = 0.3  # outside the cab wall
+    mirror_yaw_out_deg: float = 20.0
+    mirror_pitch_deg: float = 12.0
+    mirror_hfov_deg: float = 90.0
 
     def validate(self) -> None:
         for name in ("width", "height"):
@@ -62,8 +76,10 @@ class CameraConfig:
                 raise ValueError(
                     f"camera {name}={v!r} out of range: need an int in [{MIN_RESOLUTION}, {MAX_RESOLUTION}]"
                 )
-        if not 10.0 <= self.hfov_deg <= 170.0:
-            raise ValueError(f"camera hfov_deg={self.hfov_deg} out of range [10, 170]")
+        for name in ("hfov_deg", "mirror_hfov_deg"):
+            if not 10.0 <= getattr(self, name) <= 170.0:
+                raise ValueError(f"camera {name}={getattr(self, name)} out of range [10, 170]")
+        types.get_rig(self.rig)
 
 
 def mount_pose(pos, yaw: float, pitch_down: float) -> np.ndarray:
@@ -80,24 +96,33 @@ def mount_pose(pos, yaw: float, pitch_down: float) -> np.ndarray:
 def make_camera_rig(c: CameraConfig, T_tractor_cab: np.ndarray, T_trailer_rear: np.ndarray) -> types.CameraRig:
     """The :class:`types.CameraRig` of cameras ``c`` at the given mounts (intrinsics at ``c`` size).
 
-    ``T_tractor_cab (3, 4, 4)``: the cab cameras in the tractor frame; ``T_trailer_rear (3, 4, 4)``:
-    the rear cameras in the trailer frame, both in ``CAMERA_NAMES`` order.
+    ``T_tractor_cab (len(tractor_cams), 4, 4)``: the cab cameras in the tractor frame;
+    ``T_trailer_rear (3, 4, 4)``: the rear cameras in the trailer frame, both in the order of the
+    rig's ``tractor_cams`` / ``trailer_cams``. Cameras outside the paper's six (the mirror rig's)
+    get ``c.mirror_hfov_deg``, the others ``c.hfov_deg``.
     """
     c.validate()
+    layout = types.get_rig(c.rig)
     cab, rear = np.asarray(T_tractor_cab), np.asarray(T_trailer_rear)
-    if cab.shape != (len(types.TRACTOR_CAMS), 4, 4) or rear.shape != (len(types.TRAILER_CAMS), 4, 4):
-        raise ValueError(f"camera mounts must be (3, 4, 4) each, got {cab.shape} and {rear.shape}")
-    T_tractor_cam = np.tile(np.eye(4), (6, 1, 1))
-    T_trailer_cam = np.tile(np.eye(4), (6, 1, 1))
-    T_tractor_cam[list(types.TRACTOR_CAMS)] = cab
-    T_trailer_cam[list(types.TRAILER_CAMS)] = rear
-    K = geometry.intrinsics_from_fov(c.width, c.height, math.radians(c.hfov_deg))
+    want = ((len(layout.tractor_cams), 4, 4), (len(layout.trailer_cams), 4, 4))
+    if (cab.shape, rear.shape) != want:
+        raise ValueError(f"camera mounts of the {layout.name!r} rig must be {want[0]} and {want[1]}, "
+                         f"got {cab.shape} and {rear.shape}")
+    S = layout.num_cams
+    T_tractor_cam = np.tile(np.eye(4), (S, 1, 1))
+    T_trailer_cam = np.tile(np.eye(4), (S, 1, 1))
+    T_tractor_cam[list(layout.tractor_cams)] = cab
+    T_trailer_cam[list(layout.trailer_cams)] = rear
+    K = np.stack([np.asarray(geometry.intrinsics_from_fov(
+        c.width, c.height, math.radians(c.hfov_deg if name in types.CAMERA_NAMES else c.mirror_hfov_deg)))
+        for name in layout.cameras])
     return types.CameraRig(
-        K=jnp.broadcast_to(K, (6, 3, 3)).astype(jnp.float32),
+        K=jnp.asarray(K, jnp.float32),
         T_tractor_cam=jnp.asarray(T_tractor_cam, jnp.float32),
         T_trailer_cam=jnp.asarray(T_trailer_cam, jnp.float32),
         width=c.width,
         height=c.height,
+        layout=layout.name,
     )
 
 
@@ -109,10 +134,13 @@ def with_resolution(rig: types.CameraRig, width: int, height: int) -> types.Came
 
 
 def camera_poses(rig: types.CameraRig, T_world_tractor: jax.Array, T_world_trailer: jax.Array) -> jax.Array:
-    """World poses of the six cameras. ``(..., 4, 4) x2 -> (..., 6, 4, 4)``."""
-    cab = T_world_tractor[..., None, :, :] @ rig.T_tractor_cam[jnp.array(types.TRACTOR_CAMS)]
-    rear = T_world_trailer[..., None, :, :] @ rig.T_trailer_cam[jnp.array(types.TRAILER_CAMS)]
-    return jnp.concatenate([cab, rear], axis=-3)
+    """World poses of the rig's S cameras, in its camera order. ``(..., 4, 4) x2 -> (..., S, 4, 4)``."""
+    layout = types.get_rig(rig.layout)
+    on_trailer = np.zeros(layout.num_cams, bool)
+    on_trailer[list(layout.trailer_cams)] = True
+    cab = T_world_tractor[..., None, :, :] @ rig.T_tractor_cam
+    rear = T_world_trailer[..., None, :, :] @ rig.T_trailer_cam
+    return jnp.where(on_trailer[:, None, None], rear, cab)
 
 
 def rear_rig_transforms(rig: types.CameraRig) -> tuple[jax.Array, jax.Array]:

@@ -215,9 +215,10 @@ _SITE_SIZE = (0.05, 0.005, 0.005)  # invisible 5 cm markers (the rest: MuJoCo's 
 def camera_mounts(cfg: TruckConfig) -> tuple[np.ndarray, np.ndarray]:
     """Fixed mounts of the cab cameras in the tractor frame and of the rear cameras in the trailer frame.
 
-    Returns ``(T_tractor_cam (3, 4, 4), T_trailer_cam (3, 4, 4))`` in ``CAMERA_NAMES`` order
-    (front, front-left, front-right) and (back, back-left, back-right). The tractor frame sits at
-    the rear-axle center on the ground, the trailer frame at the trailer-axle center on the ground.
+    Returns ``(T_tractor_cam (C, 4, 4), T_trailer_cam (3, 4, 4))`` in the order of the rig's
+    ``tractor_cams`` (front, front-left, front-right, then for the mirror rig mirror-left,
+    mirror-right: C = 3 or 5) and (back, back-left, back-right). The tractor frame sits at the
+    rear-axle center on the ground, the trailer frame at the trailer-axle center on the ground.
     """
     c = cfg.camera
     x_front = cfg.cab_front - 0.1
@@ -231,6 +232,11 @@ def camera_mounts(cfg: TruckConfig) -> tuple[np.ndarray, np.ndarray]:
         sensors.mount_pose([x_front - 0.1, -half_cab - 0.15, c.cab_height - 0.05], -math.radians(c.side_yaw_deg),
                            math.radians(c.cab_pitch_deg)),
     ]
+    if "CAM_MIRROR_LEFT" in types.get_rig(c.rig).cameras:
+        x_m, y_m = cfg.cab_front - c.mirror_setback, half_cab + c.mirror_arm
+        back = math.pi - math.radians(c.mirror_yaw_out_deg)  # heading: backwards, turned outwards
+        cab += [sensors.mount_pose([x_m, y_m, c.mirror_height], back, math.radians(c.mirror_pitch_deg)),
+                sensors.mount_pose([x_m, -y_m, c.mirror_height], -back, math.radians(c.mirror_pitch_deg))]
     # The rear face of the box, behind the trailer axle; side cameras stand slightly proud of the
     # walls so that the box never occludes them.
     x_rear = -cfg.trailer_rear_overhang
@@ -347,8 +353,9 @@ def _add_tractor(base: mujoco.MjsBody, cfg: TruckConfig, loads: _Loads, mounts: 
     for i, x in enumerate((-0.65, 0.65)):
         _tire(tractor, f"tractor_tire_r{i}l", x, 0.95, r, r, 0.27)
         _tire(tractor, f"tractor_tire_r{i}r", x, -0.95, r, r, 0.27)
-    for i, cam in enumerate(types.TRACTOR_CAMS):
-        _camera(tractor, types.CAMERA_NAMES[cam], mounts[i])
+    layout = types.get_rig(cfg.camera.rig)
+    for i, cam in enumerate(layout.tractor_cams):
+        _camera(tractor, layout.cameras[cam], mounts[i])
     return tractor
 
 
@@ -381,8 +388,9 @@ def _add_trailer(tractor: mujoco.MjsBody, cfg: TruckConfig, loads: _Loads, mount
     # The rear mounts are given in the trailer frame (axle center on the ground).
     T_body_trailer = np.eye(4)
     T_body_trailer[:3, 3] = [-L2, 0.0, -h5]
-    for i, cam in enumerate(types.TRAILER_CAMS):
-        _camera(trailer, types.CAMERA_NAMES[cam], T_body_trailer @ mounts[i])
+    layout = types.get_rig(cfg.camera.rig)
+    for i, cam in enumerate(layout.trailer_cams):
+        _camera(trailer, layout.cameras[cam], T_body_trailer @ mounts[i])
     return trailer
 
 

@@ -20,9 +20,13 @@ from dcap_jax.stt4at.rig import (  # noqa: F401
     CAMERA_NAMES,
     FRAME_RATE_HZ,
     FRONT_CAM,
+    PAPER_RIG,
     REAR_CAM,
+    RIGS,
     TRACTOR_CAMS,
     TRAILER_CAMS,
+    Rig,
+    get_rig,
 )
 
 
@@ -44,8 +48,8 @@ class Trajectory:
     tractor_angular_velocity: jax.Array  # (T, 3) rad/s, tractor-frame angular velocity
     trailer_velocity: jax.Array  # (T, 3) m/s, trailer-frame linear velocity
     trailer_angular_velocity: jax.Array  # (T, 3) rad/s, trailer-frame angular velocity
-    T_world_cam: jax.Array  # (T, 6, 4, 4) OpenCV camera poses in the world
-    T_tractor_cam: jax.Array  # (T, 6, 4, 4) OpenCV camera poses in the tractor frame
+    T_world_cam: jax.Array  # (T, S, 4, 4) OpenCV camera poses in the world (S cameras of the rig)
+    T_tractor_cam: jax.Array  # (T, S, 4, 4) OpenCV camera poses in the tractor frame
     T_front_rear: jax.Array  # (T, 4, 4) CAM_BACK in the CAM_FRONT frame: the dCAP target
     maneuver: jax.Array  # (T,) int32 index into scenarios.MANEUVERS
     jackknife: jax.Array  # (T,) bool, articulation beyond the model's jackknife threshold
@@ -56,18 +60,19 @@ class Trajectory:
 
 @struct.dataclass
 class CameraRig:
-    """Intrinsics and the fixed mounts of the six cameras.
+    """Intrinsics and the fixed mounts of the S cameras of the rig preset ``layout`` (``RIGS``).
 
-    ``T_tractor_cam[0:3]`` are the cab cameras (fixed in the tractor frame);
-    ``T_trailer_cam[3:6]`` are the trailer-rear cameras (fixed in the trailer frame). The other
-    entries of each array are unused and hold identity.
+    ``T_tractor_cam[layout.tractor_cams]`` are the cab cameras (fixed in the tractor frame; 0-2 in
+    the paper's rig); ``T_trailer_cam[layout.trailer_cams]`` the trailer-rear cameras (fixed in the
+    trailer frame; 3-5). The other entries of each array are unused and hold identity.
     """
 
-    K: jax.Array  # (6, 3, 3) pinhole intrinsics at (height, width)
-    T_tractor_cam: jax.Array  # (6, 4, 4)
-    T_trailer_cam: jax.Array  # (6, 4, 4)
+    K: jax.Array  # (S, 3, 3) pinhole intrinsics at (height, width)
+    T_tractor_cam: jax.Array  # (S, 4, 4)
+    T_trailer_cam: jax.Array  # (S, 4, 4)
     width: int = struct.field(pytree_node=False, default=112)
     height: int = struct.field(pytree_node=False, default=64)
+    layout: str = struct.field(pytree_node=False, default="paper")  # name of the rig preset (dcap_jax.stt4at.rig)
 
 
 SEG_CLASSES: tuple[str, ...] = (

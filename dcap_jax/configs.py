@@ -53,6 +53,11 @@ class DataConfig:
     # CTA's ego motion and the kinematic prior: "poses" (the export's true ego poses) or "odometry"
     # (the tractor's noisy wheel speed and gyro, the hitch-kinematics baseline's own input).
     ego_motion: str = "poses"
+    generate_args: tuple[str, ...] = ()  # extra generator flags then, e.g. ("--rig", "mirror")
+    # Train only on the scenes of these trailer types (empty: all) and measure only their truck
+    # geometry; a scene of another type (validation, test) gets the nearest known type's geometry
+    # and static calibration: a trailer type held out of training.
+    trailer_types: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any, Iterator, Protocol
+from typing import Any, Iterator, Protocol, Sequence
 
 import grain
 import jax
@@ -107,6 +107,7 @@ class BenchmarkSource:
         self._maneuver = index.maneuver
         self.scene_names = index.scene_names
         self.maneuver_names = index.maneuver_names
+        self.cameras = index.cameras  # (S,) the export's camera channels, the camera axis's order
 
     def __len__(self) -> int:
         return int(self._rows.shape[0])
@@ -146,7 +147,7 @@ class BenchmarkSource:
         H, W = self.image_size
         h, w = self._stored[g, :, 0], self._stored[g, :, 1]
         # Pixel-corner convention (cx = W/2 for a centered camera): resizing scales K's rows exactly.
-        scale = np.stack([W / w, H / h, np.ones(6)], axis=-1)
+        scale = np.stack([W / w, H / h, np.ones(len(w))], axis=-1)
         intrinsics = (self._K[g] * scale[:, :, None]).astype(np.float32)
         # Slot q's motion is that of its own frame from the frame before, real only when slot q-1 is.
         motion_ok = valid & np.concatenate([[False], valid[:-1]])
@@ -168,10 +169,14 @@ class BenchmarkSource:
 
 
 def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool = False,
-                ego_motion: str = "poses") -> BenchmarkSource:
+                ego_motion: str = "poses", trailer_types: Sequence[str] = (),
+                known_types: Sequence[str] = ()) -> BenchmarkSource:
     """The random-access source of ``split`` of the export at ``root`` (schema-checked on load).
 
-    ``truck``: add the ``arms`` and ``kin`` fields (:func:`dcap_jax.truck_inputs.truck_inputs`).
+    ``truck``: add the ``arms`` and ``kin`` fields (:func:`dcap_jax.truck_inputs.truck_inputs`), with
+    the truck geometry measured on the training scenes of ``known_types`` (empty: every type; a
+    scene of another type gets the nearest known type's). ``trailer_types``: keep only the scenes
+    of these trailer types (empty: all), e.g. to train without one type and score it held out.
     ``ego_motion``: what CTA's ego motion and the kinematic prior are computed from, ``"poses"``
     (the export's true ego poses) or ``"odometry"`` (the tractor's noisy wheel speed and gyro, as
     the hitch-kinematics baseline uses: :func:`reader.odometry_ego_motion`).
@@ -185,14 +190,23 @@ def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool 
     if ego_motion == "odometry":
         index = dataclasses.replace(index, prev_ego_motion=reader.odometry_ego_motion(root, index))
     scenes = list(index.scene_names) if split == "all" else split_scenes(root, split)
+    if trailer_types:
+        from dcap_jax.baselines import runner
+
+        type_of = runner.scene_trailer_types(root)
+        unknown = sorted(set(trailer_types) - set(type_of.values()))
+        if unknown:
+            raise ValueError(f"{root}: no scene has trailer type(s) {unknown}; it has {sorted(set(type_of.values()))}")
+        scenes = [n for n in scenes if type_of[n] in trailer_types]
     rows = index.frames_of(scenes)
     if rows.size == 0:
-        raise ValueError(f"{root}: split '{split}' has no frames")
+        only = f" of trailer types {list(trailer_types)}" if trailer_types else ""
+        raise ValueError(f"{root}: split '{split}' has no frames{only}")
     extra = None
     if truck:
         from dcap_jax.truck_inputs import truck_inputs
 
-        extra = truck_inputs(root, index)
+        extra = truck_inputs(root, index, known_types=known_types)
     return BenchmarkSource(index, rows, image_size, extra)
 
 
@@ -303,7 +317,8 @@ class GrainSource:
     Evaluation (``train=False``): dataset order, the last partial batch kept.
 
     ``batch_size`` is global; each process yields ``batch_size // shard_count`` rows. ``truck``:
-    samples carry ``arms`` and ``kin`` (see the module docstring). ``ego_motion``: see :func:`make_source`.
+    samples carry ``arms`` and ``kin`` (see the module docstring). ``ego_motion``, ``trailer_types``
+    and ``known_types``: see :func:`make_source`.
     """
 
     def __init__(
@@ -320,6 +335,8 @@ class GrainSource:
         worker_count: int = 0,
         truck: bool = False,
         ego_motion: str = "poses",
+        trailer_types: Sequence[str] = (),
+        known_types: Sequence[str] = (),
     ):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -332,7 +349,8 @@ class GrainSource:
         if batch_size % shard_count:
             raise ValueError(f"batch_size {batch_size} is not divisible by the {shard_count} processes")
         local = batch_size // shard_count
-        self.source = make_source(root, split, tuple(image_size), truck, ego_motion)
+        self.source = make_source(root, split, tuple(image_size), truck, ego_motion, tuple(trailer_types),
+                                  tuple(known_types))
         ds = grain.MapDataset.source(self.source)
         if train:
             ds = ds.shuffle(seed=seed)
@@ -367,12 +385,25 @@ def benchmark_sources(cfg: TrainConfig, model_cfg: DCAPConfig) -> tuple[GrainSou
     """Train and validation sources of ``cfg.data`` at the model's image size.
 
     Training is sharded by process; every process reads the whole validation split (see
-    :func:`predict_source`).
+    :func:`predict_source`). ``cfg.data.trailer_types`` (if set) filters the training scenes, and
+    only their truck geometry is measured; validation keeps every type. Raises ValueError when the
+    export's cameras are not the model's ``num_cams``.
     """
+    known = tuple(cfg.data.trailer_types)
     common = dict(image_size=model_cfg.image_size, worker_count=cfg.data.worker_count,
-                  truck=needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
+                  truck=needs_arms(model_cfg), ego_motion=cfg.data.ego_motion, known_types=known)
     train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed,
-                            shard_index=jax.process_index(), shard_count=jax.process_count(), **common)
+                            shard_index=jax.process_index(), shard_count=jax.process_count(), trailer_types=known,
+                            **common)
+    check_cameras(train_src.source, model_cfg, cfg.data.root)
     val_src = GrainSource(cfg.data.root, cfg.data.val_split, cfg.batch_size, train=False, **common)
     return train_src, val_src
+
+
+def check_cameras(source: BenchmarkSource, model_cfg: DCAPConfig, root: str) -> None:
+    """ValueError unless the export's camera count is the model's ``num_cams`` (a rig mismatch)."""
+    if len(source.cameras) != model_cfg.num_cams:
+        raise ValueError(f"{root} has {len(source.cameras)} cameras ({', '.join(source.cameras)}) but the model "
+                         f"expects num_cams={model_cfg.num_cams}; set model.num_cams={len(source.cameras)} "
+                         "(e.g. experiments/configs/mirror.py for the mirror rig)")
 

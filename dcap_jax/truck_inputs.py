@@ -20,10 +20,13 @@ import numpy as np
 from dcap_jax.baselines import hitch
 
 
-def truck_inputs(root: str, index, geometry_split: str = "train") -> dict[str, np.ndarray]:
+def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()) -> dict[str, np.ndarray]:
     """``{"arms": (N, 2, 4, 4), "kin": (N, 2)}`` float32 for every frame of ``index`` (a FrameIndex).
 
-    Raises ValueError naming a trailer type that no scene of ``geometry_split`` has.
+    ``known_types`` (empty: all): measure only these trailer types; a scene of another type (one
+    held out of training) gets the geometry of the known type nearest in nominal length
+    (:func:`dcap_jax.baselines.runner.nearest_trailer_type`). Without it, raises ValueError naming a
+    trailer type that no scene of ``geometry_split`` has.
     """
     import jax.numpy as jnp
 
@@ -31,6 +34,9 @@ def truck_inputs(root: str, index, geometry_split: str = "train") -> dict[str, n
 
     geoms = runner.workshop_geometry(root, geometry_split)
     types = runner.scene_trailer_types(root)
+    if known_types:
+        geoms = {t: g for t, g in geoms.items() if t in known_types}
+        types = {n: runner.nearest_trailer_type(t, geoms) for n, t in types.items()}
     n = len(index)
     arms = np.zeros((n, 2, 4, 4), np.float32)
     kin = np.zeros((n, 2), np.float32)

@@ -2,6 +2,7 @@
 
     make eval RUN=runs/default                 # latest checkpoint, the held-out-town test split
     python -m experiments.eval --run runs/default --step best --split val
+    python -m experiments.eval --run runs/held_out_40ft --trailer-types 40ft   # only the 40 ft scenes
 
 Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
 for "Static Calibration" and the run's dCAP variant, then the same per maneuver, and writes
@@ -41,10 +42,17 @@ def variant_name(model_cfg) -> str:
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
 
 
-def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0) -> dict:
+def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
+                 trailer_types: tuple[str, ...] = (), measured_geometry: bool = False) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
-    training selects on).
+    training selects on), on its scenes of ``trailer_types`` only when given.
+
+    A run trained on some trailer types (``data.trailer_types``) meets the others as unseen: static
+    calibration and the truck geometry of dCAP's lever arms are then the nearest trained type's
+    (:func:`runner.nearest_trailer_type`), unless ``measured_geometry``, which measures the lever
+    arms of every type on the training split (a workshop measuring the new trailer once; its
+    static calibration stays the nearest type's).
 
     Returns ``{"step", "split", "rows": {name: summary}, "by_maneuver": {name: {maneuver: summary}},
     "table", "maneuver_table"}``; also written to ``<run_dir>/eval_<split>_<step>.{json,md}``.
@@ -53,13 +61,17 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     split = split or "test"
     mesh = tr.make_mesh()
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
+    known = tuple(cfg.data.trailer_types)
     source = data.GrainSource(cfg.data.root, split, cfg.batch_size, model_cfg.image_size, train=False,
-                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
+                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion,
+                              trailer_types=tuple(trailer_types), known_types=() if measured_geometry else known)
+    data.check_cameras(source.source, model_cfg, cfg.data.root)
     pred = tr.predict_source(params, model_cfg, source, mesh, max_batches)
     # Static calibration is single-shot per trailer type (a workshop calibrates each trailer once), as
     # in experiments.pose_table, so both tables hold the same static row.
-    T_static = runner.static_per_trailer_type(runner.load_split(cfg.data.root, cfg.data.train_split))
-    trailer_of = runner.scene_trailer_types(cfg.data.root)
+    T_static = runner.static_per_trailer_type(runner.load_split(cfg.data.root, cfg.data.train_split), known)
+    trailer_of = {n: runner.nearest_trailer_type(t, T_static)
+                  for n, t in runner.scene_trailer_types(cfg.data.root).items()}
     scene_names = source.source.scene_names
     T_static_frames = np.stack([T_static[trailer_of[scene_names[int(i)]]] for i in pred["scene_index"]])
     names = np.asarray(source.source.maneuver_names)[pred["maneuver"]]
@@ -75,13 +87,16 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "run": str(run_dir),
         "step": step,
         "split": split,
+        "trailer_types": list(trailer_types),
+        "measured_geometry": measured_geometry,
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
         "by_maneuver": by_maneuver,
         "table": metrics.format_pose_table(rows),
         "maneuver_table": metrics.format_pose_table(maneuver_rows),
     }
-    out = Path(run_dir) / f"eval_{split}_{step}"
+    tag = "".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
+    out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
     tmp = out.with_name(f".{out.name}.md.tmp")
     tmp.write_text(result["table"] + "\n\n" + result["maneuver_table"] + "\n")
@@ -96,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="test",
                         help="dataset split (default: test, the held-out towns; never select anything on it)")
     parser.add_argument("--max-batches", type=int, default=0, help="evaluate only this many batches (0: all)")
+    parser.add_argument("--trailer-types", default="", help="comma-separated: score only these trailer types' scenes")
+    parser.add_argument("--measured-geometry", action="store_true",
+                        help="lever arms of every trailer type measured on the training split, also of types "
+                             "the run did not train on (default: the nearest trained type's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -104,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     step = int(args.step) if args.step.isdigit() else args.step
     if step not in ("latest", "best") and not isinstance(step, int):
         parser.error(f"--step must be 'latest', 'best' or a number, got {args.step!r}")
-    result = evaluate_run(args.run, step, args.split, args.max_batches)
+    types = tuple(t for t in args.trailer_types.split(",") if t)
+    result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])

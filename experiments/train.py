@@ -39,7 +39,8 @@ def ensure_dataset(data: configs.DataConfig) -> None:
         return
     if jax.process_index() != 0:
         raise ValueError(f"dataset {data.root} is missing; process 0 generates it, run that first")
-    cmd = [sys.executable, "-m", "articulated_sim.dataset", "--preset", data.generate_preset, "--out", data.root]
+    cmd = [sys.executable, "-m", "articulated_sim.dataset", "--preset", data.generate_preset, "--out", data.root,
+           *data.generate_args]
     log.info("dataset %s not found; generating it: %s", data.root, " ".join(cmd))
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
@@ -67,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ensure_dataset(cfg.data)
     t_data = time.perf_counter() - t0
     if cfg.static_pose_prior and "pose_prior" not in cfg.model:
-        cfg = with_pose_prior(cfg, static.static_calibration_from_export(cfg.data.root, cfg.data.train_split))
+        cfg = with_pose_prior(cfg, static.static_calibration_from_export(cfg.data.root, cfg.data.train_split,
+                                                                         cfg.data.trailer_types))
     run_dir = args.run_dir or os.path.join("runs", cfg.name)
     train_src, val_src = data.benchmark_sources(cfg, cfg.model_config())
     log.info("%s: %d training steps per epoch, %d epochs, %d device(s), run folder %s",

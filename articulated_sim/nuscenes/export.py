@@ -40,8 +40,7 @@ from PIL import Image
 
 from articulated_sim import types
 from dcap_jax.stt4at import geometry, schema
-from dcap_jax.stt4at.rig import CAMERA_NAMES as CAMERA_CHANNELS
-from dcap_jax.stt4at.rig import CHANNELS, LIDAR_CHANNEL, SPLIT_KEYS, TRAILER_CHANNELS
+from dcap_jax.stt4at.rig import LIDAR_CHANNEL, SPLIT_KEYS, get_rig
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +76,7 @@ MOVING_SPEED = 0.3  # m/s; below this an agent counts as stopped
 
 DENSE_FILE = "dense.npz"
 DENSE_FIELDS: dict[str, type] = {"depth": np.float16, "seg": np.uint8, "instance": np.int16}
-"""Arrays of ``samples/<scene>/dense.npz``, each ``(T, 6, H, W)`` like the scene's images (camera
+"""Arrays of ``samples/<scene>/dense.npz``, each ``(T, S, H, W)`` like the scene's images (camera
 order of ``CAMERA_NAMES``): ``depth`` meters along the optical axis (0 where nothing is hit;
 float16 keeps 1e-3 relative precision), ``seg`` the ``types.SEG_CLASSES`` id (the truck's own
 ``tractor`` and ``trailer`` included), ``instance`` the agent instance (-1 for sky, static stuff
@@ -105,10 +104,11 @@ class AgentTracks:
 
 @dataclasses.dataclass(frozen=True)
 class SceneInput:
-    """Everything the exporter writes for one scene (numpy arrays, T frames, 6 cameras).
+    """Everything the exporter writes for one scene (numpy arrays, T frames, S cameras of ``rig``).
 
     ``T_world_cam`` is the ground truth the trailer-camera calibrations are derived from;
-    ``T_tractor_cam_fixed[0:3]`` are the cab mounts (constant per scene).
+    ``T_tractor_cam_fixed[rig.tractor_cams]`` are the cab mounts (constant per scene). ``rig`` names
+    the camera layout (``dcap_jax.stt4at.rig.RIGS``); the cameras follow its order.
     """
 
     name: str
@@ -119,21 +119,22 @@ class SceneInput:
     time: np.ndarray  # (T,) s
     T_world_tractor: np.ndarray  # (T, 4, 4)
     T_world_trailer: np.ndarray  # (T, 4, 4)
-    T_world_cam: np.ndarray  # (T, 6, 4, 4) OpenCV cameras
-    T_tractor_cam_fixed: np.ndarray  # (6, 4, 4); rows 0-2 used
+    T_world_cam: np.ndarray  # (T, S, 4, 4) OpenCV cameras
+    T_tractor_cam_fixed: np.ndarray  # (S, 4, 4); the rows of rig.tractor_cams used
     articulation: np.ndarray  # (T,) rad
     hitch_rpy: np.ndarray  # (T, 3) rad
     maneuver: np.ndarray  # (T,) int index into maneuver_names
     maneuver_names: tuple[str, ...]
-    K: np.ndarray  # (6, 3, 3) at (height, width)
-    images: np.ndarray  # (T, 6, H, W, 3) uint8
+    K: np.ndarray  # (S, 3, 3) at (height, width)
+    images: np.ndarray  # (T, S, H, W, 3) uint8
     T_tractor_lidar: np.ndarray  # (4, 4)
     lidar: Sequence[np.ndarray]  # T arrays (N, 4) x, y, z, intensity or (N, 5) with ring, LIDAR_TOP frame
     gnss: Mapping[str, Mapping[str, np.ndarray]]  # unit ('tractor'/'trailer') -> field -> (T, ...)
     agents: AgentTracks | None = None
     map_name: str = ""  # the TownMap this scene lies on; each procedural town instance is its own map
     world_offset: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))  # (3,) added to global positions
-    dense: Mapping[str, np.ndarray] | None = None  # DENSE_FIELDS -> (T, 6, H, W), written to dense.npz when given
+    dense: Mapping[str, np.ndarray] | None = None  # DENSE_FIELDS -> (T, S, H, W), written to dense.npz when given
+    rig: str = "paper"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,6 +178,7 @@ def scene_from_trajectory(
         K=_f64(rig.K), images=np.asarray(images), T_tractor_lidar=_f64(T_tractor_lidar), lidar=list(lidar),
         gnss=gnss, agents=agents, map_name=map_name,
         world_offset=np.zeros(3) if world_offset is None else _f64(world_offset), dense=dense,
+        rig=rig.layout,
     )
 
 
@@ -215,17 +217,21 @@ def scene_timestamps(index: int, time: np.ndarray) -> np.ndarray:
 
 def _validate_input(s: SceneInput) -> None:
     T = s.time.shape[0]
+    try:
+        S = get_rig(s.rig).num_cams
+    except ValueError as e:
+        raise ValueError(f"scene {s.name}: {e}") from None
     expect = {
-        "T_world_tractor": (T, 4, 4), "T_world_trailer": (T, 4, 4), "T_world_cam": (T, 6, 4, 4),
-        "T_tractor_cam_fixed": (6, 4, 4), "articulation": (T,), "hitch_rpy": (T, 3), "maneuver": (T,),
-        "K": (6, 3, 3), "T_tractor_lidar": (4, 4),
+        "T_world_tractor": (T, 4, 4), "T_world_trailer": (T, 4, 4), "T_world_cam": (T, S, 4, 4),
+        "T_tractor_cam_fixed": (S, 4, 4), "articulation": (T,), "hitch_rpy": (T, 3), "maneuver": (T,),
+        "K": (S, 3, 3), "T_tractor_lidar": (4, 4),
     }
     for field, shape in expect.items():
         got = np.shape(getattr(s, field))
         if got != shape:
             raise ValueError(f"scene {s.name}: {field} has shape {got}, expected {shape}")
-    if s.images.ndim != 5 or s.images.shape[:2] != (T, 6) or s.images.shape[-1] != 3 or s.images.dtype != np.uint8:
-        raise ValueError(f"scene {s.name}: images must be (T={T}, 6, H, W, 3) uint8, "
+    if s.images.ndim != 5 or s.images.shape[:2] != (T, S) or s.images.shape[-1] != 3 or s.images.dtype != np.uint8:
+        raise ValueError(f"scene {s.name}: images must be (T={T}, {S}, H, W, 3) uint8 ({s.rig} rig), "
                          f"got {s.images.shape} {s.images.dtype}")
     if len(s.lidar) != T:
         raise ValueError(f"scene {s.name}: lidar has {len(s.lidar)} sweeps for {T} frames")
@@ -303,7 +309,9 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
     T_g_trailer = shift @ _f64(scene.T_world_trailer)
     # Trailer cameras: the exact instantaneous pose in the tractor frame, from the world poses.
     T_tractor_cam = _relative(_f64(scene.T_world_tractor)[:, None], _f64(scene.T_world_cam))
-    T_tractor_cam[:, :3] = _f64(scene.T_tractor_cam_fixed)[None, :3]
+    layout = get_rig(scene.rig)
+    cab = list(layout.tractor_cams)
+    T_tractor_cam[:, cab] = _f64(scene.T_tractor_cam_fixed)[None, cab]
     q_tractor, q_trailer = _quat(T_g_tractor[:, :3, :3]), _quat(T_g_trailer[:, :3, :3])
     q_cam = _quat(T_tractor_cam[..., :3, :3])
     q_lidar = _quat(_f64(scene.T_tractor_lidar)[:3, :3])
@@ -331,16 +339,16 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
         }
 
     fixed_cs = {}
-    for c in range(3):
-        fixed_cs[c] = token(scene.name, "calibrated_sensor", CAMERA_CHANNELS[c])
-        t["calibrated_sensor"].append(cs_record(fixed_cs[c], CAMERA_CHANNELS[c], T_tractor_cam[0, c], q_cam[0, c],
+    for c in cab:
+        fixed_cs[c] = token(scene.name, "calibrated_sensor", layout.cameras[c])
+        t["calibrated_sensor"].append(cs_record(fixed_cs[c], layout.cameras[c], T_tractor_cam[0, c], q_cam[0, c],
                                                 scene.K[c]))
     lidar_cs = token(scene.name, "calibrated_sensor", LIDAR_CHANNEL)
     t["calibrated_sensor"].append(cs_record(lidar_cs, LIDAR_CHANNEL, _f64(scene.T_tractor_lidar), q_lidar, None))
 
-    for ch in CHANNELS:
+    for ch in layout.channels:
         os.makedirs(os.path.join(tmp, ch))
-    sd_tok = {(f, ch): token(scene.name, "sample_data", ch, f) for f in range(T) for ch in CHANNELS}
+    sd_tok = {(f, ch): token(scene.name, "sample_data", ch, f) for f in range(T) for ch in layout.channels}
     T_world_lidar = _f64(scene.T_world_tractor) @ _f64(scene.T_tractor_lidar)
     lidar_world = []
     for f in range(T):
@@ -352,7 +360,7 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
             "token": ego_tok[f], "timestamp": int(ts[f]), "translation": T_g_tractor[f, :3, 3].tolist(),
             "rotation": q_tractor[f].tolist(),
         })
-        for c, ch in enumerate(CHANNELS):
+        for c, ch in enumerate(layout.channels):
             name = f"{scene.name}__{ch}__{int(ts[f])}"
             if ch == LIDAR_CHANNEL:
                 pts = np.asarray(scene.lidar[f], dtype=np.float32)
@@ -365,7 +373,7 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
             else:
                 fname, fmt, w, h = f"{name}.jpg", "jpg", W, H
                 Image.fromarray(scene.images[f, c]).save(os.path.join(tmp, ch, fname), quality=jpeg_quality)
-                if c < 3:
+                if c in fixed_cs:
                     cs = fixed_cs[c]
                 else:
                     cs = token(scene.name, "calibrated_sensor", ch, f)
@@ -403,7 +411,8 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
                             **{k: np.asarray(scene.dense[k]).astype(dt) for k, dt in DENSE_FIELDS.items()})
 
     _atomic_write_json(os.path.join(tmp, "tables.json"), {
-        "meta": {"name": scene.name, "index": scene.index, "town": scene.town, "frames": T}, "tables": t,
+        "meta": {"name": scene.name, "index": scene.index, "town": scene.town, "frames": T, "rig": scene.rig},
+        "tables": t,
     })
     if os.path.isdir(final):
         shutil.rmtree(final)
@@ -579,10 +588,15 @@ def finalize(root: str, version: str, split_seed: int, manifest: Mapping[str, An
     tables["attribute"] = [{"token": token("attribute", a), "name": a, "description": a} for a in ATTRIBUTES]
     tables["visibility"] = [{"token": str(i + 1), "level": lv, "description": d}
                             for i, (lv, d) in enumerate(VISIBILITY_LEVELS)]
+    # Scenes written before the rig was recorded hold the paper's.
+    rigs = sorted({p["meta"].get("rig", "paper") for p in parts})
+    if len(rigs) != 1:
+        raise ValueError(f"{root}: its scenes were written with different camera rigs {rigs}; one export holds one rig")
+    layout = get_rig(rigs[0])
     tables["sensor"] = [
         {"token": token("sensor", ch), "channel": ch, "modality": "lidar" if ch == LIDAR_CHANNEL else "camera",
-         "mount": "trailer" if ch in TRAILER_CHANNELS else "tractor"}
-        for ch in CHANNELS
+         "mount": "trailer" if ch in layout.trailer_channels else "tractor"}
+        for ch in layout.channels
     ]
     maps: dict[str, list[str]] = {}
     for rec in tables["log"]:

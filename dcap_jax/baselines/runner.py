@@ -255,6 +255,21 @@ def workshop_geometry(root: str, split: str = "train") -> dict[str, hitch.HitchG
     return _measure(index, tables, tokens_of, trailer_type, names, set(names))[0]
 
 
+def nearest_trailer_type(trailer_type: str, known) -> str:
+    """The type of ``known`` whose nominal length is closest to ``trailer_type``'s: what stands in
+    for a trailer type nothing was measured or calibrated on. Type names carry the length ("40ft")."""
+    def feet(name: str) -> float:
+        digits = "".join(ch for ch in name if ch.isdigit() or ch == ".")
+        if not digits:
+            raise ValueError(f"trailer type {name!r} carries no nominal length (like '48ft')")
+        return float(digits)
+
+    known = sorted(known)
+    if not known:
+        raise ValueError(f"no known trailer type to stand in for {trailer_type!r}")
+    return trailer_type if trailer_type in known else min(known, key=lambda k: abs(feet(k) - feet(trailer_type)))
+
+
 def scene_trailer_types(root: str) -> dict[str, str]:
     """``{scene name: trailer type}`` of every scene of the export."""
     index, _, _, trailer_type = _read_export(root)
@@ -324,10 +339,12 @@ def _pose(rec: dict) -> np.ndarray:
                                             jnp.asarray(rec["translation"], jnp.float64)))
 
 
-def static_per_trailer_type(train: Split) -> dict[str, np.ndarray]:
-    """Single-shot static calibration of each trailer type from the straightest train frame."""
+def static_per_trailer_type(train: Split, trailer_types=()) -> dict[str, np.ndarray]:
+    """Single-shot static calibration of each trailer type (of ``trailer_types`` only, when given)
+    from the straightest train frame."""
     out = {}
-    for tt in dict.fromkeys(s.trailer_type for s in train.scenes):
+    kept = [s.trailer_type for s in train.scenes if not trailer_types or s.trailer_type in trailer_types]
+    for tt in dict.fromkeys(kept):
         sc = [s for s in train.scenes if s.trailer_type == tt]
         out[tt] = static.static_calibration(np.concatenate([s.T_front_rear for s in sc]),
                                             np.concatenate([s.articulation for s in sc]))

@@ -45,13 +45,19 @@ def predict(T_static: np.ndarray, num_frames: int) -> np.ndarray:
     return np.broadcast_to(T_static, (num_frames, 4, 4)).copy()
 
 
-def static_calibration_from_export(root: str, split: str = "train") -> np.ndarray:
-    """:func:`static_calibration` over the frames of ``split`` of an exported benchmark. ``-> (4, 4)``."""
+def static_calibration_from_export(root: str, split: str = "train", trailer_types=()) -> np.ndarray:
+    """:func:`static_calibration` over the frames of ``split`` of an exported benchmark (only its
+    scenes of ``trailer_types`` when given). ``-> (4, 4)``."""
     from dcap_jax import data
+    from dcap_jax.baselines import runner
     from dcap_jax.stt4at import reader
 
     index = reader.load_frame_index(root, check=False)
-    rows = index.frames_of(data.split_scenes(root, split))
+    scenes = data.split_scenes(root, split)
+    if trailer_types:
+        type_of = runner.scene_trailer_types(root)
+        scenes = [n for n in scenes if type_of[n] in trailer_types]
+    rows = index.frames_of(scenes)
     if rows.size == 0:
         raise ValueError(f"{root}: split {split!r} has no frames to calibrate on")
     return static_calibration(index.T_front_rear[rows], index.articulation[rows])

@@ -19,6 +19,7 @@ import numpy as np
 from dcap_jax.stt4at import geometry, rig, schema
 
 CAMERA_CHANNELS = rig.CAMERA_NAMES
+"""The paper rig's cameras; an export's own are ``FrameIndex.cameras`` (``schema.export_rig``)."""
 
 
 def check_complete(root: str) -> None:
@@ -74,7 +75,8 @@ def _poses(recs: list[dict]) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class FrameIndex:
-    """Per-frame arrays of an export. N frames in total, S = 6 cameras.
+    """Per-frame arrays of an export. N frames in total, S cameras (``cameras``: the export's rig
+    preset, 6 for the paper's, 8 for the mirror rig), in rig order.
 
     ``prev_ego_motion[i]`` is the tractor's planar motion from frame i-1 to i in the frame-(i-1)
     tractor frame (zeros for a scene's first frame).
@@ -95,6 +97,7 @@ class FrameIndex:
     maneuver: np.ndarray  # (N,) int32
     maneuver_names: tuple[str, ...]
     town: np.ndarray  # (N,) object
+    cameras: tuple[str, ...] = CAMERA_CHANNELS  # (S,) camera channels of the camera axis
 
     def __len__(self) -> int:
         return int(self.scene_index.shape[0])
@@ -111,6 +114,8 @@ class FrameIndex:
 def load_frame_index(root: str, version: str | None = None, check: bool = True) -> FrameIndex:
     """Join the tables of an export into a :class:`FrameIndex` (schema-checked unless ``check=False``)."""
     tables = load_tables(root, version, check=check)
+    cameras = schema.export_rig(tables).cameras
+    S = len(cameras)
     by_tok = {name: {r["token"]: r for r in tables[name]}
               for name in ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")}
     channel_of_cs = {tok: by_tok["sensor"][cs["sensor_token"]]["channel"]
@@ -132,12 +137,12 @@ def load_frame_index(root: str, version: str | None = None, check: bool = True) 
         while tok:
             sample = by_tok["sample"][tok]
             data = data_of.get(tok, {})
-            missing = [c for c in CAMERA_CHANNELS if c not in data]
+            missing = [c for c in cameras if c not in data]
             if missing:
                 raise schema.SchemaError("sample", tok, "data", f"no key frame for {missing}")
             if tok not in maneuver_of or tok not in trailer_of:
                 raise schema.SchemaError("sample", tok, "token", "no maneuver / trailer_pose record for this sample")
-            sds = [data[c] for c in CAMERA_CHANNELS]
+            sds = [data[c] for c in cameras]
             css = [by_tok["calibrated_sensor"][sd["calibrated_sensor_token"]] for sd in sds]
             scene_idx.append(si)
             frame_idx.append(f)
@@ -154,12 +159,12 @@ def load_frame_index(root: str, version: str | None = None, check: bool = True) 
 
     scene_index = np.asarray(scene_idx, dtype=np.int32)
     frame_index = np.asarray(frame_idx, dtype=np.int32)
-    T_tractor_cam = _poses(cams).reshape(-1, 6, 4, 4)
+    T_tractor_cam = _poses(cams).reshape(-1, S, 4, 4)
     T_global_tractor = _poses(egos)
     with jax.enable_x64(True):
         # The devkit composition: camera in the global frame = ego_pose @ calibrated_sensor.
         T_global_cam = jnp.asarray(T_global_tractor)[:, None] @ jnp.asarray(T_tractor_cam)
-        T_front_rear = np.asarray(geometry.relative(T_global_cam[:, 0], T_global_cam[:, 3]))
+        T_front_rear = np.asarray(geometry.relative(T_global_cam[:, rig.FRONT_CAM], T_global_cam[:, rig.REAR_CAM]))
         prev = np.concatenate([T_global_tractor[:1], T_global_tractor[:-1]], axis=0)
         motion = np.asarray(geometry.ego_motion(jnp.asarray(prev), jnp.asarray(T_global_tractor)))
     motion = np.where((frame_index > 0)[:, None], motion, 0.0)
@@ -175,9 +180,9 @@ def load_frame_index(root: str, version: str | None = None, check: bool = True) 
         scene_index=scene_index,
         frame_index=frame_index,
         timestamp=np.asarray(ts, dtype=np.int64),
-        image_paths=np.asarray(paths, dtype=object).reshape(-1, 6),
-        image_size=np.asarray(sizes, dtype=np.int32).reshape(-1, 6, 2),
-        K=np.asarray(Ks, dtype=np.float64).reshape(-1, 6, 3, 3),
+        image_paths=np.asarray(paths, dtype=object).reshape(-1, S),
+        image_size=np.asarray(sizes, dtype=np.int32).reshape(-1, S, 2),
+        K=np.asarray(Ks, dtype=np.float64).reshape(-1, S, 3, 3),
         T_tractor_cam=T_tractor_cam,
         T_global_tractor=T_global_tractor,
         T_front_rear=T_front_rear,
@@ -186,6 +191,7 @@ def load_frame_index(root: str, version: str | None = None, check: bool = True) 
         maneuver=np.asarray(mans, dtype=np.int32),
         maneuver_names=maneuver_names,
         town=np.asarray(towns, dtype=object),
+        cameras=cameras,
     )
 
 

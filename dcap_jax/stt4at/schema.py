@@ -10,7 +10,8 @@ table, record and field of the first problem it finds:
   upright and camera ``y`` axes (OpenCV, down) point down, which a scalar-last quaternion breaks;
 * timestamps increase along every scene and every sensor stream, and key frames carry their
   sample's timestamp;
-* every sample has all seven channels, and every trailer-camera ``sample_data`` has its own
+* the sensor table's cameras are one rig preset's (``rig.RIGS``: the paper's six, or the mirror
+  rig's eight), every sample has all of that rig's channels, and every trailer-camera ``sample_data`` has its own
   ``calibrated_sensor`` record (the time-varying extrinsics).
 
 Tables are plain ``dict[str, list[dict]]`` as read from ``<root>/<version>/<table>.json``.
@@ -24,7 +25,7 @@ import os
 from collections import defaultdict
 from typing import Any, Iterable
 
-from dcap_jax.stt4at.rig import CHANNELS, TRAILER_CHANNELS
+from dcap_jax.stt4at.rig import LIDAR_CHANNEL, Rig, rig_of_cameras
 
 NUSCENES_TABLES: tuple[str, ...] = (
     "attribute",
@@ -368,7 +369,17 @@ def _channel(index: dict[str, dict[str, dict]], sd: dict) -> str:
     return index["sensor"][index["calibrated_sensor"][sd["calibrated_sensor_token"]]["sensor_token"]]["channel"]
 
 
+def export_rig(tables: Tables) -> Rig:
+    """The rig preset of an export's sensor table (its camera channels); SchemaError when none matches."""
+    cams = [r["channel"] for r in tables["sensor"] if r.get("channel") != LIDAR_CHANNEL]
+    try:
+        return rig_of_cameras(cams)
+    except ValueError as e:
+        raise SchemaError("sensor", None, "channel", str(e)) from None
+
+
 def _check_sensors_per_sample(tables: Tables, index: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
+    layout = export_rig(tables)
     channels_of: dict[str, dict[str, dict]] = defaultdict(dict)
     cs_users: dict[str, int] = defaultdict(int)
     for sd in tables["sample_data"]:
@@ -386,10 +397,10 @@ def _check_sensors_per_sample(tables: Tables, index: dict[str, dict[str, dict]])
         if index["ego_pose"][sd["ego_pose_token"]]["timestamp"] != sd["timestamp"]:
             raise SchemaError("sample_data", sd["token"], "ego_pose_token", "ego pose is from another instant")
     for s in tables["sample"]:
-        missing = [c for c in CHANNELS if c not in channels_of[s["token"]]]
+        missing = [c for c in layout.channels if c not in channels_of[s["token"]]]
         if missing:
             raise SchemaError("sample", s["token"], "data", f"no key frame for {missing}")
-        for ch in TRAILER_CHANNELS:
+        for ch in layout.trailer_channels:
             sd = channels_of[s["token"]][ch]
             if cs_users[sd["calibrated_sensor_token"]] != 1:
                 raise SchemaError(
