@@ -191,3 +191,35 @@ def test_test_split_is_readable(exported):
         data.make_source(root, "test", SIZE)
     with pytest.raises(ValueError, match="split must be one of"):
         data.split_scenes(root, "holdout")
+
+
+def test_trailer_type_filter_keeps_only_those_scenes(exported, tmp_path):
+    import json
+
+    from dcap_jax.baselines import runner
+
+    root = str(tmp_path / "typed")
+    shutil.copytree(exported[0], root)
+    log_path = os.path.join(root, "v1.0-mini", "log.json")
+    with open(log_path) as f:
+        logs = json.load(f)
+    kinds = ["53ft", "48ft", "40ft", "40ft", "53ft"]
+    for rec, kind in zip(sorted(logs, key=lambda r: r["logfile"]), kinds):
+        rec["trailer_type"] = kind
+    with open(log_path, "w") as f:
+        json.dump(logs, f)
+    type_of = runner.scene_trailer_types(root)
+    src = data.make_source(root, "all", SIZE, trailer_types=("40ft",))
+    seen = {src.scene_names[int(src[i]["scene_index"])] for i in range(len(src))}
+    assert seen == {n for n, t in type_of.items() if t == "40ft"} and len(seen) == 2
+    assert len(src) == 2 * NUM_FRAMES
+    with pytest.raises(ValueError, match=r"no scene has trailer type\(s\) \['28ft'\]"):
+        data.make_source(root, "all", SIZE, trailer_types=("28ft",))
+    # What stands in for a type never trained on: the nearest in nominal length.
+    assert runner.nearest_trailer_type("40ft", {"53ft", "48ft"}) == "48ft"
+    assert runner.nearest_trailer_type("53ft", {"53ft", "48ft"}) == "53ft"
+    with pytest.raises(ValueError, match="no nominal length"):
+        runner.nearest_trailer_type("dry_van", {"53ft"})
+    split = runner.load_split(root, "all")
+    assert set(runner.static_per_trailer_type(split, ("53ft", "48ft"))) == {"53ft", "48ft"}
+    assert set(runner.static_per_trailer_type(split)) == {"53ft", "48ft", "40ft"}
