@@ -7,7 +7,15 @@ Run:
 
 Everything but the camera layout is experiments/configs/default.py (same scenes, seeds, towns and
 splits: the generator draws nothing from the rig), so its rows sit beside the default's in
-docs/results.md ("Second rig"); the figures are there.
+docs/results.md ("Second rig").
+
+Expected on the 2-core CPU (2026-12-16, shared with other jobs, load 10-17): generating 25 min 11 s,
+training 1,728 steps and evaluating 11.5 min; then
+
+    split 'val' (312 frames): Static Calibration 1.260 m / 0.103 rad, dCAP 0.210 m / 0.021 rad
+    split 'test' (552 frames): Static Calibration 1.475 m / 0.106 rad, dCAP 0.520 m / 0.044 rad
+
+(six cameras, experiments/configs/default.py: val 0.245 / 0.024, test 0.538 / 0.046).
 """
 
 import dataclasses

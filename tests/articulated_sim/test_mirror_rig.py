@@ -139,3 +139,17 @@ def test_export_round_trips_with_eight_cameras(clip):
     tables = reader.load_tables(root)
     mounts = {s["channel"]: s["mount"] for s in tables["sensor"]}
     assert mounts["CAM_MIRROR_LEFT"] == mounts["CAM_MIRROR_RIGHT"] == "tractor" and mounts["CAM_BACK"] == "trailer"
+
+
+def test_pipeline_feeds_eight_cameras_and_refuses_a_six_camera_model(clip):
+    from dcap_jax import data
+    from dcap_jax.models import dcap
+
+    _, _, _, root = clip
+    src = data.make_source(root, "all", (16, 24))
+    s = src[3]
+    assert s["images"].shape == (3, 8, 16, 24, 3) and s["intrinsics"].shape == (8, 3, 3)
+    assert s["T_tractor_cam"].shape == (3, 8, 4, 4) and src.cameras == rig.MIRROR_RIG.cameras
+    data.check_cameras(src, dcap.get_config("tiny", num_cams=8), root)
+    with pytest.raises(ValueError, match=r"8 cameras .*CAM_MIRROR_RIGHT.* num_cams=6; set model.num_cams=8"):
+        data.check_cameras(src, dcap.get_config("tiny"), root)

@@ -254,7 +254,8 @@ def test_grain_eval_source_keeps_every_frame(export_root):
 
 
 @pytest.mark.parametrize(
-    "name", ["default", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full"]
+    "name", ["default", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full",
+             "mirror", "held_out_40ft"]
 )
 def test_experiment_configs_load_and_describe_themselves(name):
     from experiments import configs
@@ -266,6 +267,10 @@ def test_experiment_configs_load_and_describe_themselves(name):
     if name.startswith("ablation_"):
         flags = name.removeprefix("ablation_")
         assert (model_cfg.use_cca, model_cfg.use_cta) == ("cca" in flags, "cta" in flags)
+    if name == "mirror":
+        assert model_cfg.num_cams == 8 and cfg.data.generate_args == ("--rig", "mirror")
+    if name == "held_out_40ft":
+        assert cfg.data.trailer_types == ("53ft", "48ft")
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
