@@ -21,8 +21,9 @@ count on the default preset's val split):
 Ego motion of this run (CTA and the prior): the export's ground-truth ego poses. The encoder is the
 VGGT-shaped stub with random weights, frozen, as in the paper. 6 epochs of 288 steps.
 
-Expected on the 2-core CPU (2026-12-16, fresh clone, venv built): 9 min 56 s in all (5.3 min
-generating data/default with the rasterizer and 2 workers, 3.8 min training and evaluating);
+Expected on the 2-core CPU (2026-12-16, fresh clone, venv built, nothing else running): 10 min
+34 s in all (4.6 min generating data/default with the rasterizer and 2 workers, 3.6 min training,
+the rest start-up and the two evaluations);
 then (static calibration per trailer type from the training scenes)
 
     split 'val' (312 frames)
