@@ -147,15 +147,18 @@ ERROR6_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
 
 def pose_error6(T_pred, T_gt) -> np.ndarray:
     """``[t_pred - t_gt, log(R_gt^T R_pred)]`` ``(N, 6)`` float64 of ``(N, 4, 4)`` poses: the error whose
-    per-component Laplace scales dCAP's uncertainty head predicts (:func:`dcap_jax.losses.pose_error6`,
-    :func:`dcap_jax.baselines.fusion.pose_residual`)."""
-    from scipy.spatial.transform import Rotation
+    per-component Laplace scales dCAP's uncertainty head predicts: :func:`geometry.pose_error` in
+    float64 (the fusion's dCAP residual; :func:`dcap_jax.losses.pose_error6` on pose encodings)."""
+    import jax
+    import jax.numpy as jnp
+
+    from dcap_jax.stt4at import geometry
 
     T_pred, T_gt = np.asarray(T_pred, np.float64), np.asarray(T_gt, np.float64)
     if T_pred.shape != T_gt.shape or T_pred.ndim != 3 or T_pred.shape[-2:] != (4, 4):
         raise ValueError(f"T_pred and T_gt must both be (N, 4, 4), got {T_pred.shape} and {T_gt.shape}")
-    R_rel = np.swapaxes(T_gt[:, :3, :3], -1, -2) @ T_pred[:, :3, :3]
-    return np.concatenate([T_pred[:, :3, 3] - T_gt[:, :3, 3], Rotation.from_matrix(R_rel).as_rotvec()], -1)
+    with jax.enable_x64(True):
+        return np.asarray(geometry.pose_error(jnp.asarray(T_pred), jnp.asarray(T_gt)))
 
 
 def laplace_radius(scale, level: float) -> np.ndarray:

@@ -118,10 +118,8 @@ def front_rear_of_state(x: jax.Array, geom: HitchGeometry) -> jax.Array:
     return geo.se3_inverse(geom.T_tractor_front) @ T_tractor_trailer @ geom.T_trailer_rear
 
 
-def pose_residual(T_meas: jax.Array, T_model: jax.Array) -> jax.Array:
-    """``[t_meas - t_model, log(R_model^T R_meas)]`` ``(6,)``: the dCAP measurement convention."""
-    dR = T_model[:3, :3].T @ T_meas[:3, :3]
-    return jnp.concatenate([T_meas[:3, 3] - T_model[:3, 3], geo.quat_to_axis_angle(geo.mat_to_quat(dR))])
+pose_residual = geo.pose_error
+"""``pose_residual(T_meas, T_model) -> (6,)``: the dCAP measurement convention, :func:`geo.pose_error`."""
 
 
 def _rot2(a: jax.Array, v: jax.Array) -> jax.Array:

@@ -189,6 +189,15 @@ def relative(T_w_a: jax.Array, T_w_b: jax.Array) -> jax.Array:
     return se3_inverse(T_w_a) @ T_w_b
 
 
+def pose_error(T_pred: jax.Array, T_ref: jax.Array) -> jax.Array:
+    """``[t_pred - t_ref, log(R_ref^T R_pred)]``: the 6-D error of poses ``(..., 4, 4)`` against
+    reference poses, ``-> (..., 6)``. Translation in the poses' parent frame (m), then the rotation
+    vector of the predicted rotation in the reference's frame (rad, angle in [0, pi]). The one
+    convention of dCAP's predicted error scales and of the fusion estimator's dCAP measurement."""
+    dR = jnp.swapaxes(T_ref[..., :3, :3], -1, -2) @ T_pred[..., :3, :3]
+    return jnp.concatenate([T_pred[..., :3, 3] - T_ref[..., :3, 3], quat_to_axis_angle(mat_to_quat(dR))], -1)
+
+
 def transform_points(T_a_b: jax.Array, p_b: jax.Array) -> jax.Array:
     """Map points from frame b to frame a. ``(..., 4, 4), (..., N, 3) -> (..., N, 3)``."""
     return jnp.einsum("...ij,...nj->...ni", T_a_b[..., :3, :3], p_b) + T_a_b[..., None, :3, 3]
