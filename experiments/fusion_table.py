@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     noise = fusion.tune_from_split(train)
     T_static = runner.static_per_trailer_type(train)
     results, md = {}, []
+    os.makedirs(args.out, exist_ok=True)
     for scenario in ["clean"] + [x for x in args.scenarios.split(",") if x]:
         root = (args.data if scenario == "clean"
                 else faulted_root(args.faults, args.data, args.split, scenario, args.seed))
@@ -306,13 +307,11 @@ def main(argv: list[str] | None = None) -> int:
         results[scenario] = entry
         md += scenario_markdown(scenario, entry, summ, len(gt))
         # Every row's poses in experiments.pose_table's format: the detection table's --predictions.
-        os.makedirs(args.out, exist_ok=True)
         save_predictions(Path(args.out) / f"predictions_{scenario}.npz", {"split": sp, "pred": pred, "valid": valid})
     header = [(f"Fault tables: split '{args.split}' of {args.data}, fault seed {args.seed}, "
                f"{len(train.scenes)} training scenes for tuning; {time.time() - t0:.0f} s."), "",
               ("dCAP rows from " + args.dcap if args.dcap else
                "No dCAP rows: no --dcap predictions given (experiments.calibration_table writes them)."), ""]
-    os.makedirs(args.out, exist_ok=True)
     for name, text in (("fusion_table.md", "\n".join(header + md) + "\n"),
                        ("fusion_table.json", json.dumps({"noise": dataclasses.asdict(noise), "scenarios": results},
                                                         indent=1, default=float))):
