@@ -10,7 +10,9 @@ odometry + GNSS. With ``--dcap DIR`` (dCAP predictions with a covariance, :func:
 :mod:`experiments.calibration_table` writes them from a run with the uncertainty head) three more:
 dCAP alone, the fused estimator with dCAP's poses (odometry + GNSS + dCAP), and the same with both
 GNSS units ignored over the whole clip (odometry + dCAP); dCAP's covariance is scaled by the
-camera-health weight (:func:`fusion.dcap_covariance_weight`).
+camera-health weight (:func:`fusion.dcap_covariance_weight`, on its white part) and by
+``--dcap-inflation``; ``--dcap-error-fit`` (dCAP's predictions on the training split) adds its
+correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_error`).
 
 The truck geometry and the static calibration come from the clean training split (a workshop
 measures the truck once; the faults are on the evaluated split only). The wheel speed is the
@@ -146,11 +148,12 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
         pred[FUSED].append(np.asarray(out.T_front_rear, np.float64))
         if dcap is not None:
             sl = slice(off, off + len(s.rows))
-            weight = np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None else 1.0
-            cov = dcap[1][sl] * np.reshape(weight, (-1, 1, 1)) * dcap_inflation
+            weight = (np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None
+                      else np.ones(len(s.rows)))
             pred[DCAP].append(dcap[0][sl])
             with_dcap = dict(inputs, noise=noise, dcap_pose=jnp.asarray(dcap[0][sl], jnp.float32),
-                             dcap_cov=jnp.asarray(cov, jnp.float32), dt=s.dt)
+                             dcap_cov=jnp.asarray(dcap[1][sl] * dcap_inflation, jnp.float32),
+                             dcap_weight=jnp.asarray(weight, jnp.float32), dt=s.dt)
             full = fusion.fuse_jit(**with_dcap)
             pred[FUSED_ALL].append(np.asarray(full.T_front_rear, np.float64))
             diag["cov_dcap"].append(np.asarray(full.cov_front_rear, np.float64))
@@ -258,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
                         "scenarios that leave the images alone; adds the dCAP rows")
     p.add_argument("--dcap-inflation", type=float, default=1.0,
                    help="factor on dCAP's covariance in the filter (choose it on the val split)")
+    p.add_argument("--dcap-error-fit", default=None,
+                   help="dCAP predictions on the clean TRAINING split (save_dcap): fit dCAP's correlated error "
+                        "(fusion.tune_dcap_error) and carry it as a state; default: dCAP's error is white")
     p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
     p.add_argument("--table-id", default="fusion_dcap_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -266,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     train = runner.load_split(args.data, "train")
     noise = fusion.tune_from_split(train)
+    if args.dcap_error_fit:
+        noise = fusion.tune_dcap_error(train, *load_dcap(args.dcap_error_fit, train), noise)
+        log.info("dCAP error model from %s: tau %s s, correlated share %s", args.dcap_error_fit,
+                 np.round(noise.dcap_tau, 2), np.round(noise.dcap_corr, 2))
     T_static = runner.static_per_trailer_type(train)
     results, md = {}, []
     os.makedirs(args.out, exist_ok=True)

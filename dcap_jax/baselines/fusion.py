@@ -1,15 +1,33 @@
 """One estimator for every source of trailer pose: odometry, dCAP and both GNSS units, gated.
 
 The state is the off-axle-hitch model of :mod:`dcap_jax.baselines.hitch` plus what the sensors
-get wrong, ``x (8,)`` (see ``STATE``):
+get wrong, ``x (14,)`` (see ``STATE``):
 
-    [px, py, yaw, beta, pitch, roll, scale, gyro_bias]
+    [px, py, yaw, beta, pitch, roll, scale, gyro_bias, e_tx, e_ty, e_tz, e_rx, e_ry, e_rz]
 
 ``px, py, yaw``: the tractor's rear-axle pose in a local world frame (the caller's origin);
 ``beta``: articulation (tractor yaw minus trailer yaw); ``pitch, roll``: of the trailer about the
 fifth wheel (random walks, seen only by dCAP; planar GNSS cannot see them); ``scale``: true speed
 over wheel-odometry speed (tyre radius, load: the odometry-scale fault); ``gyro_bias``: tractor
-yaw-gyro bias (rad/s).
+yaw-gyro bias (rad/s); ``e_*``: the slowly varying part of dCAP's error, in
+:func:`pose_residual`'s convention (below).
+
+dCAP's error is not white: its pose comes from a network that sees a clip's frames through a
+kinematic prior, and its error on one frame is mostly its error on the previous one. Its
+predicted variance ``s_k^2`` is split into a correlated share ``rho`` and a white rest: the
+correlated part, normalized by ``s_k``, is a first-order Gauss-Markov process of time constant
+``tau`` (:class:`FusionNoise` ``dcap_corr``, ``dcap_tau``; :func:`fit_gauss_markov` fits both on
+training-split residuals), so ``e_k = phi (s_k / s_{k-1}) e_{k-1} + w``, ``phi = exp(-dt / tau)``,
+``var(w) = rho s_k^2 (1 - phi^2)``, and dCAP's measurement is ``pose + e`` with the white
+variance ``(1 - rho) s_k^2``. ``rho = 0`` is the white-noise model (``e`` stays 0). Where GNSS pins
+the hitch, the filter learns ``e`` and stops counting a clip-long offset as fresh evidence on
+every frame; without GNSS it weighs dCAP's clip mean against the hitch kinematics.
+
+Process noise is propagated, not guessed per state: the wheel-speed and gyro noise go through the
+motion model's Jacobian in its inputs (so the gyro noise moves yaw and articulation together and
+the wheel noise acts along the track), and what the odometry cannot explain is added on top:
+lateral slip across the track (``pos_process``), the hitch model's own one-step error
+(``beta_process``), the pitch/roll, scale and gyro-bias walks.
 
 Per frame, :func:`fuse` predicts the state from the interval's odometry (wheel speed and tractor
 gyro, the same RK4 of the hitch model as :func:`hitch.hitch_kinematics`) and then updates it with
@@ -44,8 +62,14 @@ from dcap_jax.baselines.hitch import HitchGeometry
 from dcap_jax.baselines.kalman import GnssImu
 from dcap_jax.stt4at import geometry as geo
 
-STATE = ("px", "py", "yaw", "beta", "pitch", "roll", "scale", "gyro_bias")
-PX, PY, YAW, BETA, PITCH, ROLL, SCALE, BIAS = range(len(STATE))
+STATE = ("px", "py", "yaw", "beta", "pitch", "roll", "scale", "gyro_bias",
+         "e_tx", "e_ty", "e_tz", "e_rx", "e_ry", "e_rz")
+PX, PY, YAW, BETA, PITCH, ROLL, SCALE, BIAS = range(8)
+DCAP_ERR = slice(8, 14)
+"""The dCAP error states (:func:`pose_residual`'s order)."""
+ODO = 4
+"""Leading entries of the motion model's input: ``[v0, w0, v1, w1]``; then 6 dCAP-error factors and
+6 dCAP-error process variances (:func:`predict_state`, :func:`process_cov`)."""
 ITERATIONS = 3
 """Relinearizations of each update (:func:`gated_update`)."""
 SOURCES = ("odometry", "gnss_tractor", "gnss_trailer", "dcap")
@@ -60,13 +84,13 @@ class FusionNoise:
 
     gnss_pos: float = 0.02  # m per axis
     gnss_heading: float = 0.0349  # rad (2 deg)
-    gyro: float = 0.005  # rad/s white noise of the tractor gyro
+    gyro: float = 0.005  # rad/s white noise of the tractor gyro, per sample
     gyro_bias_walk: float = 2e-4  # rad/s per sqrt(s)
-    wheel_speed: float = 0.05  # m/s white noise of the wheel odometry
+    wheel_speed: float = 0.05  # m/s white noise of the wheel odometry, per sample
     scale_walk: float = 1e-4  # per sqrt(s): the odometry scale is near constant over a clip
-    beta_process: float = 0.002  # rad per step: tyre slip and unmodelled hitch dynamics
-    pitch_roll_walk: float = 0.002  # rad per step
-    pos_process: float = 0.005  # m per step: lateral slip of the tractor
+    beta_process: float = 0.0005  # rad per step: the hitch model's own error (tyre slip, dynamics)
+    pitch_roll_walk: float = 0.0005  # rad per step
+    pos_process: float = 0.001  # m per step: lateral slip of the tractor across its track
     # Priors (articulation and hitch pitch/roll from training scenes; position and yaw unknown).
     beta_mean: float = 0.0
     beta_std: float = 0.4
@@ -82,14 +106,18 @@ class FusionNoise:
     # Gates: chi-square 99.9 % quantiles of 3 (each GNSS unit) and 6 (dCAP) degrees of freedom.
     gate_gnss: float = 16.27
     gate_dcap: float = 22.46
+    # dCAP's correlated error (module docstring), per component in pose_residual's order:
+    # share of its predicted variance that is correlated, and the time constant (s).
+    dcap_corr: tuple = (0.0,) * 6
+    dcap_tau: tuple = (1.0,) * 6
 
 
 @struct.dataclass
 class FusionOutput:
     """Per-frame result of :func:`fuse` for T frames."""
 
-    x: jax.Array  # (T, 8) filtered state (STATE order)
-    P: jax.Array  # (T, 8, 8) its covariance
+    x: jax.Array  # (T, 14) filtered state (STATE order)
+    P: jax.Array  # (T, 14, 14) its covariance
     T_front_rear: jax.Array  # (T, 4, 4) CAM_BACK in CAM_FRONT from the state
     cov_front_rear: jax.Array  # (T, 6, 6) covariance of T_front_rear in pose_residual's convention
     articulation_rate: jax.Array  # (T,) rad/s, d(beta)/dt of the hitch model at the state
@@ -113,7 +141,7 @@ def tractor_trailer_from_hitch(beta: jax.Array, pitch: jax.Array, roll: jax.Arra
 
 
 def front_rear_of_state(x: jax.Array, geom: HitchGeometry) -> jax.Array:
-    """``T_front_rear (4, 4)`` of a state ``x (8,)``."""
+    """``T_front_rear (4, 4)`` of a state ``x (8,)`` or ``(14,)`` (the hitch entries)."""
     T_tractor_trailer = tractor_trailer_from_hitch(x[BETA], x[PITCH], x[ROLL], geom)
     return geo.se3_inverse(geom.T_tractor_front) @ T_tractor_trailer @ geom.T_trailer_rear
 
@@ -141,41 +169,59 @@ def gnss_trailer_model(x: jax.Array, geom: HitchGeometry) -> jax.Array:
     return jnp.concatenate([ant, (yaw_tl + geo.yaw_of(geom.T_trailer_gnss[:3, :3]))[None]])
 
 
-def predict_state(x: jax.Array, odo: jax.Array, geom: HitchGeometry, dt: float) -> jax.Array:
-    """One step of the motion model. ``odo (4,)`` = ``[v0, w0, v1, w1]``: wheel speed and tractor
-    gyro at the interval's two ends (linearly interpolated, as in :func:`hitch.hitch_kinematics`)."""
-    v0, w0, v1, w1 = x[SCALE] * odo[0], odo[1] - x[BIAS], x[SCALE] * odo[2], odo[3] - x[BIAS]
+def predict_state(x: jax.Array, u: jax.Array, geom: HitchGeometry, dt: float) -> jax.Array:
+    """One step of the motion model. ``u (16,)``: ``[v0, w0, v1, w1]`` wheel speed and tractor gyro
+    at the interval's two ends (linearly interpolated, as in :func:`hitch.hitch_kinematics`), then
+    the 6 factors ``phi s_k / s_{k-1}`` of the dCAP error states (module docstring), then their 6
+    process variances (read by :func:`process_cov` only). ``x (14,)``."""
+    v0, w0, v1, w1 = x[SCALE] * u[0], u[1] - x[BIAS], x[SCALE] * u[2], u[3] - x[BIAS]
     vm, wm = 0.5 * (v0 + v1), 0.5 * (w0 + w1)
     # Midpoint heading: the path bends during the step (as kalman._tractor_track_filter).
     mid = x[YAW] + 0.5 * wm * dt
     beta = hitch._rk4(x[BETA], v0, w0, v1, w1, geom, dt)
     return (x.at[PX].add(vm * jnp.cos(mid) * dt).at[PY].add(vm * jnp.sin(mid) * dt).at[YAW].add(wm * dt)
-            .at[BETA].set(beta))
+            .at[BETA].set(beta).at[DCAP_ERR].multiply(u[ODO:ODO + 6]))
 
 
-def process_noise(noise: FusionNoise, dt: float) -> jax.Array:
-    """``Q (8, 8)`` for one predicted step (isotropic in position: slip barely scales with speed here)."""
-    pos = noise.pos_process**2 + (noise.wheel_speed * dt) ** 2
-    q = jnp.stack([
-        pos, pos, (noise.gyro * dt) ** 2, noise.beta_process**2 + (noise.gyro * dt) ** 2,
-        noise.pitch_roll_walk**2, noise.pitch_roll_walk**2, noise.scale_walk**2 * dt, noise.gyro_bias_walk**2 * dt,
-    ])
-    return jnp.diag(q)
+def process_cov(x: jax.Array, u: jax.Array, noise: FusionNoise, geom: HitchGeometry, dt: float) -> jax.Array:
+    """``Q (14, 14)`` of one predicted step from ``x`` with input ``u`` (:func:`predict_state`).
+
+    The odometry's white noise enters through the motion model's input Jacobian ``G Su G^T``. Each
+    sample is shared by two intervals; giving each interval end twice the sample's variance makes
+    the noise summed over a clip (the trapezoid of the samples) right, which is what the filter
+    must not underestimate. On top: lateral slip across the track, the hitch model's own error,
+    the pitch/roll, scale and gyro-bias walks, and the dCAP error states' Gauss-Markov noise.
+    """
+    G = jax.jacfwd(lambda o: predict_state(x, u.at[:ODO].set(o), geom, dt))(u[:ODO])
+    su = 2.0 * jnp.stack([noise.wheel_speed, noise.gyro, noise.wheel_speed, noise.gyro]) ** 2
+    Q = (G * su) @ G.T
+    normal = jnp.stack([-jnp.sin(x[YAW]), jnp.cos(x[YAW])])
+    Q = Q.at[:2, :2].add(noise.pos_process**2 * jnp.outer(normal, normal))
+    walk = jnp.zeros(x.shape[0], x.dtype).at[BETA].set(noise.beta_process**2)
+    walk = walk.at[PITCH].set(noise.pitch_roll_walk**2).at[ROLL].set(noise.pitch_roll_walk**2)
+    walk = walk.at[SCALE].set(noise.scale_walk**2 * dt).at[BIAS].set(noise.gyro_bias_walk**2 * dt)
+    walk = walk.at[DCAP_ERR].set(u[ODO + 6:ODO + 12])
+    return Q + jnp.diag(walk)
 
 
 def hold_noise(noise: FusionNoise) -> jax.Array:
-    """``Q (8, 8)`` of a step without odometry (the state is held)."""
-    # Scale and gyro bias are properties of the truck, not of its motion: they do not spread.
+    """``Q (14, 14)`` of a step without odometry (the state is held)."""
+    # Scale and gyro bias are properties of the truck, not of its motion: they do not spread; nor
+    # does dCAP's error model, which moves with dCAP's frames.
     return jnp.diag(jnp.array([noise.hold_pos**2, noise.hold_pos**2, noise.hold_yaw**2, noise.hold_beta**2,
-                               noise.pitch_roll_walk**2, noise.pitch_roll_walk**2, 0.0, 0.0]))
+                               noise.pitch_roll_walk**2, noise.pitch_roll_walk**2, 0.0, 0.0] + [0.0] * 6))
 
 
-def initial_state(noise: FusionNoise, dtype=jnp.float32) -> tuple[jax.Array, jax.Array]:
-    """Prior ``(x0 (8,), P0 (8, 8))``: pose unknown (the first GNSS fix pins it), articulation and
-    hitch pitch/roll from the training prior, odometry scale 1, no gyro bias."""
-    x0 = jnp.array([0.0, 0.0, 0.0, noise.beta_mean, noise.pitch_mean, noise.roll_mean, 1.0, 0.0], dtype)
-    P0 = jnp.diag(jnp.array([1e4, 1e4, jnp.pi**2, noise.beta_std**2, noise.pitch_roll_std**2,
-                             noise.pitch_roll_std**2, noise.scale_std**2, noise.gyro_bias_std**2], dtype))
+def initial_state(noise: FusionNoise, dtype=jnp.float32,
+                  dcap_error_var: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Prior ``(x0 (14,), P0 (14, 14))``: pose unknown (the first GNSS fix pins it), articulation and
+    hitch pitch/roll from the training prior, odometry scale 1, no gyro bias, dCAP error 0 with
+    variance ``dcap_error_var (6,)`` (default 0: the white model)."""
+    x0 = jnp.array([0.0, 0.0, 0.0, noise.beta_mean, noise.pitch_mean, noise.roll_mean, 1.0, 0.0] + [0.0] * 6, dtype)
+    p_err = jnp.zeros(6, dtype) if dcap_error_var is None else jnp.asarray(dcap_error_var, dtype)
+    P0 = jnp.diag(jnp.concatenate([jnp.array([1e4, 1e4, jnp.pi**2, noise.beta_std**2, noise.pitch_roll_std**2,
+                                              noise.pitch_roll_std**2, noise.scale_std**2,
+                                              noise.gyro_bias_std**2], dtype), p_err]))
     return x0, P0
 
 
@@ -222,14 +268,15 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
 
 
 def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: jax.Array, zs, valids, gates,
-              hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None):
+              hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None, Q_fn=None):
     """Gated EKF over T steps with several measurement sources, updated in order each step.
 
     ``f(x, u) -> x'``; ``residuals``: a tuple of ``r_i(x, z_i) -> y_i (k_i,)``; ``Q (n, n)`` or
     ``(T, n, n)``; ``Rs``: per source ``(k_i, k_i)`` or ``(T, k_i, k_i)``; ``us (T, m)``; ``zs``:
     per source ``(T, ...)``; ``valids``: per source ``(T,)`` bool; ``gates``: per source scalars
     (``jnp.inf`` disables gating). Where ``u_valid (T,)`` is False the step holds ``x`` and adds
-    ``hold_Q`` instead of predicting. With linear ``f``, ``r_i``, infinite gates and every source
+    ``hold_Q`` instead of predicting. ``Q_fn(x, u) -> (n, n)``, if given, is added to ``Q`` (process
+    noise that depends on the state and input, e.g. :func:`process_cov`). With linear ``f``, ``r_i``, infinite gates and every source
     valid this is the Kalman filter with sequential updates (tests compare with filterpy).
     Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``.
     """
@@ -243,6 +290,8 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
         x, P = carry
         u, uv, Qk, zk, Rk, vk = inp
         Fk = jax.jacfwd(f)(x, u)
+        if Q_fn is not None:
+            Qk = Qk + Q_fn(x, u)
         x = jnp.where(uv, f(x, u), x)
         P = jnp.where(uv, Fk @ P @ Fk.T + Qk, P + hold_Q)
         acc, nis = [], []
@@ -291,14 +340,18 @@ def _as_cov6(cov: jax.Array) -> jax.Array:
 
 def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: FusionNoise = FusionNoise(),
          tractor: GnssImu | None = None, trailer: GnssImu | None = None,
-         dcap_pose: jax.Array | None = None, dcap_cov: jax.Array | None = None, dt: float = 0.1) -> FusionOutput:
+         dcap_pose: jax.Array | None = None, dcap_cov: jax.Array | None = None,
+         dcap_weight: jax.Array | None = None, dt: float = 0.1) -> FusionOutput:
     """Fuse every available source over one scene of T frames. ``-> FusionOutput``.
 
     ``speed (T,)``: wheel odometry (m/s); ``yaw_rate (T,)``: tractor gyro z (rad/s); NaN =
     missing. ``tractor`` / ``trailer``: GNSS-IMU readings (``position (T, 3)`` in the local world
     frame, ``heading (T,)``; NaN rows = no fix; only position xy and heading are used) or None.
     ``dcap_pose (T, 4, 4)`` predicted ``T_front_rear`` (NaN = no prediction) with ``dcap_cov``
-    ``(T, 6, 6)`` or ``(T, 6)`` variances (module docstring), or None. Pure: jit with ``dt`` static.
+    ``(T, 6, 6)`` or ``(T, 6)`` variances (module docstring), or None. ``dcap_weight (T,)``
+    (default 1) multiplies only the white part of dCAP's covariance: a frame-local fault (a
+    camera failed, :func:`dcap_covariance_weight`), not a change of the correlated error's scale.
+    Pure: jit with ``dt`` static.
     """
     speed = jnp.asarray(speed)
     dtype = speed.dtype
@@ -319,6 +372,17 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     v_dc = jnp.all(jnp.isfinite(dcap_pose.reshape(T, -1)), -1) & jnp.all(jnp.isfinite(dcap_cov.reshape(T, -1)), -1)
     dcap_pose = jnp.where(v_dc[:, None, None], dcap_pose, jnp.eye(4, dtype=dtype)).astype(dtype)
     dcap_cov = jnp.where(v_dc[:, None, None], dcap_cov, jnp.eye(6, dtype=dtype))
+    weight = jnp.ones(T, dtype) if dcap_weight is None else jnp.asarray(dcap_weight, dtype)
+    if weight.shape != (T,):
+        raise ValueError(f"dcap_weight must be ({T},), got {weight.shape}")
+    corr = jnp.clip(jnp.broadcast_to(jnp.asarray(noise.dcap_corr, dtype), (6,)), 0.0, 0.99)
+    phi = jnp.exp(-dt / jnp.broadcast_to(jnp.asarray(noise.dcap_tau, dtype), (6,)))
+    # The correlated error's scale s_k: dCAP's own, carried over frames without a prediction.
+    last = jax.lax.cummax(jnp.where(v_dc, jnp.arange(T), -1))
+    var = jnp.diagonal(dcap_cov, axis1=1, axis2=2)[jnp.where(last < 0, jnp.argmax(v_dc), last)]
+    factor = jnp.concatenate([jnp.ones((1, 6), dtype), phi * jnp.sqrt(var[1:] / var[:-1])])
+    q_err = jnp.concatenate([jnp.zeros((1, 6), dtype), corr * var[1:] * (1.0 - phi**2)])
+    R_dcap = dcap_cov * ((1.0 - corr)[:, None] * (1.0 - corr)[None, :]) ** 0.5 * weight[:, None, None]
 
     angle3 = jnp.array([False, False, True])
 
@@ -329,16 +393,18 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
         return r
 
     def r_dcap(x, z):
-        return pose_residual(z, front_rear_of_state(x, geom))
+        return pose_residual(z, front_rear_of_state(x, geom)) - x[DCAP_ERR]
 
     R_gnss = jnp.diag(jnp.array([noise.gnss_pos**2, noise.gnss_pos**2, noise.gnss_heading**2], dtype))
-    x0, P0 = initial_state(noise, dtype)
+    x0, P0 = initial_state(noise, dtype, corr * var[0])
+    us = jnp.concatenate([jnp.where(odo_ok[:, None], odo, 0.0), factor, q_err], -1)
+    n = x0.shape[0]
     xs, Ps, acc, nis = gated_ekf(
         lambda x, u: predict_state(x, u, geom, dt), (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
-        x0, P0, process_noise(noise, dt).astype(dtype), (R_gnss, R_gnss, dcap_cov),
-        jnp.where(odo_ok[:, None], odo, 0.0),
+        x0, P0, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap), us,
         (z_tr, z_tl, dcap_pose), (v_tr, v_tl, v_dc), (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap),
         hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
+        Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt),
     )
     T_fr = jax.vmap(front_rear_of_state, in_axes=(0, None))(xs, geom)
 
@@ -422,8 +488,9 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
     ``train``: :class:`dcap_jax.baselines.runner.Split`. Per quantity, against the ground truth
     of those scenes: GNSS position and heading noise (antenna residuals), gyro noise and bias
     spread, wheel-speed noise and scale spread, the one-step error of the hitch model
-    (``beta_process``: articulation predicted over one frame from the measured odometry minus the
-    truth), the tractor's one-step position error, the articulation and hitch pitch/roll priors
+    (``beta_process``: articulation predicted over one frame from the true speed and yaw rate minus
+    the truth), the tractor's one-step lateral slip across its track, the articulation and hitch
+    pitch/roll priors (pitch/roll: median)
     (mean, spread) and the pitch/roll step. Gates stay the chi-square quantiles. Each std is
     floored at ``floor``'s value / 4 (default :class:`FusionNoise`) so a noise-free export does not
     make a filter that trusts a source absolutely.
@@ -460,14 +527,18 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         acc["scale"].append(scale - 1.0)
         acc["speed"].append(v_true - scale * v)
         beta = np.asarray(s.articulation)
+        # The hitch model's own error: stepped from the true speed and yaw rate (the sensors' noise
+        # reaches the articulation through process_cov's input Jacobian).
         step_fn = jax.vmap(hitch._rk4, in_axes=(0, 0, 0, 0, 0, None, None))
+        w_true = np.asarray(s.yaw_rate_true)
         pred = np.asarray(step_fn(*(jnp.asarray(a, jnp.float32) for a in
-                                    (beta[:-1], v[:-1], s.yaw_rate[:-1], v[1:], s.yaw_rate[1:])), g, s.dt))
+                                    (beta[:-1], v_true[:-1], w_true[:-1], v_true[1:], w_true[1:])), g, s.dt))
         acc["beta"].append(np.asarray(geo.wrap_angle(beta[1:] - pred)))
+        # Lateral slip: the rear axle's step across its midpoint heading (along the track, the
+        # wheel-speed noise and the scale state account for it).
         mid = 0.5 * (yaw_tr[1:] + yaw_tr[:-1])
-        vm = 0.5 * (v[1:] + v[:-1])
         step = T_g_tr[1:, :2, 3] - T_g_tr[:-1, :2, 3]
-        acc["xy"].append((step - s.dt * vm[:, None] * np.stack([np.cos(mid), np.sin(mid)], -1)).ravel())
+        acc["xy"].append(-step[:, 0] * np.sin(mid) + step[:, 1] * np.cos(mid))
         rpy = np.asarray(geo.mat_to_rpy(jnp.asarray(T_tt[:, :3, :3])))
         acc["pr"].append(rpy[:, :2])
         acc["dpr"].append(np.diff(rpy[:, :2], axis=0))
@@ -492,10 +563,63 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         beta_process=at_least(rms(cat["beta"]), "beta_process"),
         pos_process=at_least(rms(cat["xy"]), "pos_process"),
         beta_mean=float(np.mean(cat["art"])), beta_std=at_least(float(np.std(cat["art"])), "beta_std"),
-        pitch_mean=float(np.mean(pr[:, 1])), roll_mean=float(np.mean(pr[:, 0])),
+        # Medians: GNSS cannot see pitch/roll, so without dCAP the estimate is this prior; most scenes
+        # are flat (hitch pitch 0) and a few sloped ones drag the mean off all of them.
+        pitch_mean=float(np.median(pr[:, 1])), roll_mean=float(np.median(pr[:, 0])),
         pitch_roll_std=at_least(float(np.max(np.std(pr, axis=0))), "pitch_roll_std"),
         pitch_roll_walk=at_least(rms(cat["dpr"]), "pitch_roll_walk"),
     )
+
+
+def fit_gauss_markov(u: np.ndarray, dt: float, max_lag: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Time constant and correlated share of residuals ``u (S, T, C)`` (S clips of T frames, C
+    components, NaN = missing; normalized, e.g. error over predicted std). ``-> (tau (C,) s, rho (C,))``.
+
+    Model: ``u = c + w``, ``c`` a first-order Gauss-Markov process (``corr(c_k, c_{k+j}) = phi^j``,
+    ``phi = exp(-dt / tau)``) holding the share ``rho`` of the variance, ``w`` white. Its
+    autocorrelation at lag ``j >= 1`` is ``rho phi^j``: fitted by least squares to the pooled
+    within-clip autocorrelation at lags 1..``max_lag`` (grid over ``tau``, ``rho`` in closed form
+    for each). The per-clip mean is not removed: an offset that lasts a clip is exactly the
+    correlated error the filter must know about.
+    """
+    u = np.asarray(u, np.float64)
+    if u.ndim != 3 or u.shape[1] <= max_lag:
+        raise ValueError(f"fit_gauss_markov takes residuals (S, T, C) with T > max_lag={max_lag}, got {u.shape}")
+    ok = np.isfinite(u)
+    z = np.where(ok, u, 0.0)
+    lags = np.arange(max_lag + 1)
+    acf = np.stack([np.sum(z[:, j:] * z[:, :u.shape[1] - j], (0, 1))
+                    / np.maximum(np.sum(ok[:, j:] & ok[:, :u.shape[1] - j], (0, 1)), 1) for j in lags])
+    a = acf[1:] / np.maximum(acf[:1], 1e-300)  # (L, C)
+    taus = np.geomspace(0.2 * dt, 1000.0 * dt, 400)
+    pw = np.exp(-dt / taus)[:, None] ** lags[1:][None, :]  # (G, L)
+    rho = np.clip((pw @ a) / np.sum(pw**2, -1, keepdims=True), 0.0, 0.99)  # (G, C)
+    loss = np.sum((a[None] - rho[:, None, :] * pw[:, :, None]) ** 2, 1)  # (G, C)
+    best = np.argmin(loss, 0)
+    cols = np.arange(u.shape[-1])
+    return taus[best], rho[best, cols]
+
+
+def tune_dcap_error(train, T_dcap: np.ndarray, var_dcap: np.ndarray, noise: FusionNoise,
+                    max_lag: int = 10) -> FusionNoise:
+    """``noise`` with dCAP's correlated-error model (``dcap_corr``, ``dcap_tau``) fitted on a split's
+    dCAP predictions (pass the TRAINING split): :func:`fit_gauss_markov` on the errors
+    ``pose_residual(T_dcap, T_true)`` over the predicted std, per component.
+
+    ``train``: :class:`~dcap_jax.baselines.runner.Split` (equal-length clips); ``T_dcap (N, 4, 4)``
+    and ``var_dcap (N, 6)`` or ``(N, 6, 6)`` in split order (NaN = no prediction).
+    """
+    var = np.asarray(var_dcap, np.float64)
+    var = np.diagonal(var, axis1=1, axis2=2) if var.ndim == 3 else var
+    T_gt = np.asarray(train.T_front_rear, np.float64)
+    e = np.asarray(jax.vmap(pose_residual)(jnp.asarray(np.nan_to_num(T_dcap), jnp.float32),
+                                           jnp.asarray(T_gt, jnp.float32)), np.float64)
+    u = np.where(np.all(np.isfinite(T_dcap.reshape(len(e), -1)), -1)[:, None], e / np.sqrt(var), np.nan)
+    lengths = {len(s.rows) for s in train.scenes}
+    if len(lengths) != 1:
+        raise ValueError(f"tune_dcap_error needs clips of one length, got {sorted(lengths)}")
+    tau, rho = fit_gauss_markov(u.reshape(len(train.scenes), lengths.pop(), 6), train.scenes[0].dt, max_lag)
+    return noise.replace(dcap_corr=tuple(float(r) for r in rho), dcap_tau=tuple(float(t) for t in tau))
 
 
 def scene_inputs(scene) -> dict:

@@ -280,3 +280,47 @@ def test_dcap_outlier_is_gated_and_a_dark_rear_camera_downweights_it():
     e_down = _dT(down.T_front_rear, truth["T_front_rear"])[bad].max()
     e_raw = _dT(raw.T_front_rear, truth["T_front_rear"])[bad].max()
     assert e_down < 0.25 * e_raw, (e_down, e_raw)
+
+
+def test_fit_gauss_markov_recovers_known_time_constant():
+    rng = np.random.default_rng(0)
+    S, T, tau, rho = 400, 24, 1.0, 0.7
+    phi = np.exp(-DT / tau)
+    c = np.zeros((S, T, 2))
+    c[:, 0] = rng.standard_normal((S, 2))
+    for k in range(1, T):
+        c[:, k] = phi * c[:, k - 1] + np.sqrt(1 - phi**2) * rng.standard_normal((S, 2))
+    u = np.sqrt(rho) * c + np.sqrt(1 - rho) * rng.standard_normal((S, T, 2))
+    u[:, 5, 1] = np.nan  # a missing prediction is skipped, not a zero
+    tau_fit, rho_fit = fusion.fit_gauss_markov(u, DT)
+    np.testing.assert_allclose(tau_fit, tau, rtol=0.3)
+    np.testing.assert_allclose(rho_fit, rho, atol=0.1)
+    # White residuals: no correlated share.
+    _, rho_white = fusion.fit_gauss_markov(rng.standard_normal((S, T, 1)), DT)
+    assert rho_white[0] < 0.05
+
+
+def test_dcap_error_state_absorbs_a_constant_offset():
+    """dCAP off by a constant 0.6 m sideways (3 times its stated sigma, as on unseen towns): the
+    white-noise filter averages it into the articulation on every frame; with the error state,
+    GNSS pins the hitch and the offset goes into e_tx."""
+    geom, truth, speed, yaw_rate, tractor, trailer = _scene(seed=1)
+    T = speed.shape[0]
+    rng = np.random.default_rng(2)
+    T_gt = jnp.asarray(truth["T_front_rear"])
+    T_meas = T_gt.at[:, 0, 3].add(0.6 + 0.02 * rng.standard_normal(T).astype(np.float32))
+    var = jnp.broadcast_to(jnp.asarray([0.2**2] * 3 + [0.01**2] * 3, jnp.float32), (T, 6))
+    white = fusion.FusionNoise(gate_dcap=jnp.inf)
+    gm = white.replace(dcap_corr=(0.95,) * 6, dcap_tau=(100.0,) * 6)
+    kw = dict(tractor=tractor, trailer=trailer, dcap_pose=T_meas, dcap_cov=var, dt=DT)
+
+    def lateral_err(out):  # CAM_BACK's sideways error in CAM_FRONT, where the offset was planted
+        return float(np.mean(np.abs(np.asarray(out.T_front_rear[20:, 0, 3] - T_gt[20:, 0, 3]))))
+
+    out = fusion.fuse_jit(speed, yaw_rate, geom, gm, **kw)
+    plain = fusion.fuse_jit(speed, yaw_rate, geom, white, **kw)
+    gnss_only = lateral_err(fusion.fuse_jit(speed, yaw_rate, geom, white, tractor=tractor, trailer=trailer, dt=DT))
+    assert lateral_err(out) < 0.8 * lateral_err(plain), (lateral_err(out), lateral_err(plain))
+    assert lateral_err(out) < 1.5 * gnss_only, (lateral_err(out), gnss_only)
+    np.testing.assert_allclose(np.asarray(out.x[20:, fusion.DCAP_ERR][:, 0]), 0.6, atol=0.05)
+    assert float(jnp.max(jnp.abs(plain.x[:, fusion.DCAP_ERR]))) == 0.0  # white model: the state stays 0
