@@ -106,6 +106,10 @@ class FusionNoise:
     # Gates: chi-square 99.9 % quantiles of 3 (each GNSS unit) and 6 (dCAP) degrees of freedom.
     gate_gnss: float = 16.27
     gate_dcap: float = 22.46
+    # Articulation prior from the first odometry sample (fuse): share of clips that start at the
+    # hitch model's steady-state articulation for their curvature, and their spread about it (rad).
+    beta_ss_share: float = 0.0
+    beta_ss_std: float = 0.02
     # dCAP's correlated error (module docstring), per component in pose_residual's order:
     # share of its predicted variance that is correlated, and the time constant (s).
     dcap_corr: tuple = (0.0,) * 6
@@ -183,6 +187,17 @@ def predict_state(x: jax.Array, u: jax.Array, geom: HitchGeometry, dt: float) ->
             .at[BETA].set(beta).at[DCAP_ERR].multiply(u[ODO:ODO + 6]))
 
 
+def steady_state_articulation(v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """The articulation at which the hitch model holds still on a curve of curvature ``yaw_rate / v``:
+    ``v sin b - M w cos b = L2 w`` (:func:`hitch.articulation_rate` = 0), i.e.
+    ``b = atan(M k) + asin(L2 k / sqrt(1 + M^2 k^2))``. NaN where ``|v| < 0.5`` m/s or the curve is
+    too tight for a steady state."""
+    k = yaw_rate / jnp.where(jnp.abs(v) < 0.5, jnp.nan, v)
+    M, L2 = geom.hitch_offset, geom.trailer_wheelbase
+    arg = L2 * k / jnp.sqrt(1.0 + (M * k) ** 2)
+    return jnp.where(jnp.abs(arg) <= 1.0, jnp.arctan(M * k) + jnp.arcsin(jnp.clip(arg, -1.0, 1.0)), jnp.nan)
+
+
 def process_cov(x: jax.Array, u: jax.Array, noise: FusionNoise, geom: HitchGeometry, dt: float) -> jax.Array:
     """``Q (14, 14)`` of one predicted step from ``x`` with input ``u`` (:func:`predict_state`).
 
@@ -230,8 +245,11 @@ def initial_state(noise: FusionNoise, dtype=jnp.float32,
 
 
 def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.Array, gate: jax.Array,
-                 iterations: int = ITERATIONS) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """One iterated-EKF update with a Mahalanobis gate. ``-> (x, P, accepted (), nis ())``.
+                 iterations: int = ITERATIONS, with_loglik: bool = False):
+    """One iterated-EKF update with a Mahalanobis gate. ``-> (x, P, accepted (), nis ())``, and with
+    ``with_loglik`` a fifth ``loglik ()``: ``-(min(nis, gate) + log det S) / 2`` where the source
+    reported, else 0 (a bounded likelihood: a gated-out report costs the gate, so hypotheses can be
+    compared on the same reports, :func:`fuse`'s articulation prior).
 
     ``residual(x) -> y (k,)`` is measurement minus model (angles already wrapped); its Jacobian
     from ``jax.jacfwd`` is ``-H``. ``R (k, k)``; ``valid ()`` bool: the source reported. The update
@@ -264,11 +282,16 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
     ok = valid & jnp.isfinite(nis) & (nis <= gate)
     IKH = jnp.eye(x.shape[0], dtype=x.dtype) - K @ H
     P_new = IKH @ P @ IKH.T + K @ R @ K.T
-    return (jnp.where(ok, xi, x), jnp.where(ok, P_new, P), ok, jnp.where(valid, nis, jnp.nan))
+    out = (jnp.where(ok, xi, x), jnp.where(ok, P_new, P), ok, jnp.where(valid, nis, jnp.nan))
+    if not with_loglik:
+        return out
+    ll = -0.5 * (jnp.minimum(jnp.where(jnp.isfinite(nis), nis, gate), gate) + jnp.linalg.slogdet(S)[1])
+    return out + (jnp.where(valid, ll, 0.0),)
 
 
 def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: jax.Array, zs, valids, gates,
-              hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None, Q_fn=None):
+              hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None, Q_fn=None,
+              with_loglik: bool = False):
     """Gated EKF over T steps with several measurement sources, updated in order each step.
 
     ``f(x, u) -> x'``; ``residuals``: a tuple of ``r_i(x, z_i) -> y_i (k_i,)``; ``Q (n, n)`` or
@@ -278,7 +301,8 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
     ``hold_Q`` instead of predicting. ``Q_fn(x, u) -> (n, n)``, if given, is added to ``Q`` (process
     noise that depends on the state and input, e.g. :func:`process_cov`). With linear ``f``, ``r_i``, infinite gates and every source
     valid this is the Kalman filter with sequential updates (tests compare with filterpy).
-    Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``.
+    Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``, and with ``with_loglik`` a
+    fifth ``loglik (T,)``: each step's summed :func:`gated_update` log-likelihoods.
     """
     T = us.shape[0]
     Qs = jnp.broadcast_to(Q, (T,) + Q.shape[-2:])
@@ -294,15 +318,16 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
             Qk = Qk + Q_fn(x, u)
         x = jnp.where(uv, f(x, u), x)
         P = jnp.where(uv, Fk @ P @ Fk.T + Qk, P + hold_Q)
-        acc, nis = [], []
+        acc, nis, ll = [], [], jnp.zeros((), x.dtype)
         for r, z, R, v, g in zip(residuals, zk, Rk, vk, gates):
-            x, P, a, d = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g)
+            x, P, a, d, lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=True)
             acc.append(a)
             nis.append(d)
-        return (x, P), (x, P, jnp.stack(acc), jnp.stack(nis))
+            ll = ll + lk
+        return (x, P), (x, P, jnp.stack(acc), jnp.stack(nis), ll)
 
-    _, (xs, Ps, acc, nis) = jax.lax.scan(step, (x0, P0), (us, u_valid, Qs, tuple(zs), Rs, tuple(valids)))
-    return xs, Ps, acc, nis
+    _, (xs, Ps, acc, nis, ll) = jax.lax.scan(step, (x0, P0), (us, u_valid, Qs, tuple(zs), Rs, tuple(valids)))
+    return (xs, Ps, acc, nis, ll) if with_loglik else (xs, Ps, acc, nis)
 
 
 def _odometry_intervals(speed: jax.Array, yaw_rate: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -399,13 +424,36 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     x0, P0 = initial_state(noise, dtype, corr * var[0])
     us = jnp.concatenate([jnp.where(odo_ok[:, None], odo, 0.0), factor, q_err], -1)
     n = x0.shape[0]
-    xs, Ps, acc, nis = gated_ekf(
-        lambda x, u: predict_state(x, u, geom, dt), (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
-        x0, P0, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap), us,
-        (z_tr, z_tl, dcap_pose), (v_tr, v_tl, v_dc), (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap),
-        hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
-        Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt),
-    )
+    # Two hypotheses on the start articulation (a Gaussian sum, weighted by how well each explains
+    # the reports so far): the training prior, and the steady state of the first odometry sample.
+    beta_ss = steady_state_articulation(odo[0, 2], odo[0, 3], geom).astype(dtype)
+    ok_ss = odo_ok[0] & jnp.isfinite(beta_ss) & (noise.beta_ss_share > 0)
+    x0s = jnp.stack([x0, x0.at[BETA].set(jnp.where(ok_ss, beta_ss, x0[BETA]))])
+    P0s = jnp.stack([P0, P0.at[BETA, BETA].set(jnp.asarray(noise.beta_ss_std, dtype) ** 2)])
+    share = jnp.where(ok_ss, jnp.clip(noise.beta_ss_share, 0.0, 1.0 - 1e-6), 0.0)
+    log_prior = jnp.log(jnp.stack([1.0 - share, share]).astype(dtype))
+
+    def run(x_init, P_init):
+        return gated_ekf(
+            lambda x, u: predict_state(x, u, geom, dt), (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
+            x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap), us,
+            (z_tr, z_tl, dcap_pose), (v_tr, v_tl, v_dc), (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap),
+            hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
+            Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt), with_loglik=True,
+        )
+
+    xs2, Ps2, acc2, nis2, ll2 = jax.vmap(run)(x0s, P0s)
+    w = jax.nn.softmax(log_prior[:, None] + jnp.cumsum(ll2, axis=1), axis=0)  # (2, T)
+    # Moment-matched mixture (yaw differences wrapped); a zero weight contributes nothing, NaN included.
+    dx = (xs2 - xs2[:1]).at[..., YAW].set(geo.wrap_angle(xs2[..., YAW] - xs2[:1, :, YAW]))
+    wx = jnp.where(w[..., None] > 0, w[..., None] * dx, 0.0)
+    xs = xs2[0] + wx.sum(0)
+    d = dx - wx.sum(0)[None]
+    Ps = jnp.sum(jnp.where(w[..., None, None] > 0, w[..., None, None] * (Ps2 + d[..., :, None] * d[..., None, :]), 0.0),
+                 0)
+    best = jnp.argmax(w, 0)
+    acc = jnp.take_along_axis(acc2, best[None, :, None], 0)[0]
+    nis = jnp.take_along_axis(nis2, best[None, :, None], 0)[0]
     T_fr = jax.vmap(front_rear_of_state, in_axes=(0, None))(xs, geom)
 
     def pose_cov(x, P, T_model):
@@ -490,7 +538,8 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
     spread, wheel-speed noise and scale spread, the one-step error of the hitch model
     (``beta_process``: articulation predicted over one frame from the true speed and yaw rate minus
     the truth), the tractor's one-step lateral slip across its track, the articulation and hitch
-    pitch/roll priors (pitch/roll: median)
+    pitch/roll priors (pitch/roll: median), the share of clips that start at the steady-state
+    articulation of their first odometry sample and the spread about it
     (mean, spread) and the pitch/roll step. Gates stay the chi-square quantiles. Each std is
     floored at ``floor``'s value / 4 (default :class:`FusionNoise`) so a noise-free export does not
     make a filter that trusts a source absolutely.
@@ -498,7 +547,7 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
     floor = floor or FusionNoise()
     idx = train.index
     acc: dict[str, list] = {k: [] for k in ("pos", "head", "gyro", "bias", "speed", "scale", "beta", "xy",
-                                            "pr", "dpr", "art")}
+                                            "pr", "dpr", "art", "ss")}
 
     def f64(a):
         return np.asarray(a, np.float64)
@@ -543,6 +592,7 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         acc["pr"].append(rpy[:, :2])
         acc["dpr"].append(np.diff(rpy[:, :2], axis=0))
         acc["art"].append(beta)
+        acc["ss"].append(beta[0] - float(steady_state_articulation(jnp.asarray(v[0]), jnp.asarray(s.yaw_rate[0]), g)))
     cat = {k: np.concatenate([np.atleast_1d(np.asarray(x, np.float64)) for x in v]) if v else np.zeros(1)
            for k, v in acc.items()}
 
@@ -553,7 +603,13 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         return max(value, getattr(floor, name) / 4.0)
 
     pr = cat["pr"].reshape(-1, 2)
+    # Clips that start within 30 mrad of their steady state (turning into or out of a curve, or
+    # reversing, do not): their share and spread (the rest fall back to the wide prior).
+    ss = cat["ss"]
+    near = np.isfinite(ss) & (np.abs(ss) < 0.03)
     return floor.replace(
+        beta_ss_share=float(np.sum(near) / max(len(train.scenes), 1)),
+        beta_ss_std=at_least(rms(ss[near]) if near.any() else floor.beta_ss_std, "beta_ss_std"),
         gnss_pos=at_least(float(np.std(cat["pos"])), "gnss_pos"),
         gnss_heading=at_least(float(np.std(cat["head"])), "gnss_heading"),
         gyro=at_least(float(np.std(cat["gyro"])), "gyro"),
