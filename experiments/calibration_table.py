@@ -15,7 +15,8 @@ pose error, :func:`dcap_jax.metrics.pose_error6`'s order):
    (:func:`dcap_jax.metrics.laplace_coverage`);
 3. dCAP predictions for :mod:`experiments.fusion_table` (``--dcap <out>/dcap``):
    ``clean.npz`` on the clean test split and one file per camera fault scenario (and
-   ``<out>/dcap_val/clean.npz`` on the val split, where the fusion's choices are made), where the
+   ``<out>/dcap_val/clean.npz`` on the val split, where the fusion's choices are made, and with
+   ``--train-predictions`` ``<out>/dcap_train/clean.npz`` on the training split), where the
    camera-health check (:func:`experiments.fusion_table.camera_ok`) masks a blacked-out, frozen or
    dropped camera out of dCAP's input, as camera dropout does in training. The covariance is the
    calibrated Laplace variance ``2 (tau b)^2`` per component (:func:`fusion.laplace_variance`).
@@ -103,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenarios", default=",".join(CAMERA_SCENARIOS),
                    help="camera fault scenarios to predict on (comma-separated; empty: none)")
     p.add_argument("--out", required=True)
+    p.add_argument("--train-predictions", action="store_true",
+                   help="also write <out>/dcap_train/clean.npz on the clean training split (what "
+                        "experiments.fusion_table --dcap-error-fit fits dCAP's correlated error on)")
     p.add_argument("--record", default=None, help="results.json to put the test coverage table into")
     p.add_argument("--table-id", default="calibration_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -118,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(dcap_dir, exist_ok=True)
     save_predictions(os.path.join(args.out, "dcap_val", "clean.npz"), val, runner.load_split(args.data, "val"), tau)
     train = runner.load_split(args.data, "train")
+    if args.train_predictions:
+        save_predictions(os.path.join(args.out, "dcap_train", "clean.npz"), run_outputs(args.run, train), train, tau)
     result = {"run": args.run, "temperature": tau, "val_frames": len(val["error"]), "scenarios": {}}
     result["scenarios"]["val"] = {"rows": coverage_rows(metrics.laplace_coverage(val["error"], val["scale"], LEVELS),
                                                         "raw")}

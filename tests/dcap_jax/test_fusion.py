@@ -324,3 +324,13 @@ def test_dcap_error_state_absorbs_a_constant_offset():
     assert lateral_err(out) < 1.5 * gnss_only, (lateral_err(out), gnss_only)
     np.testing.assert_allclose(np.asarray(out.x[20:, fusion.DCAP_ERR][:, 0]), 0.6, atol=0.05)
     assert float(jnp.max(jnp.abs(plain.x[:, fusion.DCAP_ERR]))) == 0.0  # white model: the state stays 0
+
+
+def test_steady_state_articulation_holds_the_hitch_still():
+    geom = _geometry()
+    v = jnp.array([8.0, 8.0, 3.0, -4.0, 0.1])
+    w = jnp.array([0.0, 0.2, -0.3, 0.1, 0.1])
+    beta = fusion.steady_state_articulation(v, w, geom)
+    assert np.isnan(float(beta[-1]))  # no curvature from a standing truck
+    np.testing.assert_allclose(np.asarray(hitch.articulation_rate(beta[:-1], v[:-1], w[:-1], geom)), 0.0, atol=1e-5)
+    assert float(beta[0]) == 0.0 and float(beta[1]) > 0.05 and float(beta[2]) < -0.05
