@@ -328,9 +328,10 @@ def test_dcap_error_state_absorbs_a_constant_offset():
 
 def test_steady_state_articulation_holds_the_hitch_still():
     geom = _geometry()
-    v = jnp.array([8.0, 8.0, 3.0, -4.0, 0.1])
-    w = jnp.array([0.0, 0.2, -0.3, 0.1, 0.1])
+    v = jnp.array([8.0, 8.0, 3.0, -4.0, 0.1, 3.0])
+    w = jnp.array([0.0, 0.2, -0.12, 0.1, 0.1, -0.3])
     beta = fusion.steady_state_articulation(v, w, geom)
-    assert np.isnan(float(beta[-1]))  # no curvature from a standing truck
-    np.testing.assert_allclose(np.asarray(hitch.articulation_rate(beta[:-1], v[:-1], w[:-1], geom)), 0.0, atol=1e-5)
+    # No curvature from a standing truck; no steady state on a curve tighter than the trailer.
+    assert np.isnan(float(beta[4])) and np.isnan(float(beta[5]))
+    np.testing.assert_allclose(np.asarray(hitch.articulation_rate(beta[:4], v[:4], w[:4], geom)), 0.0, atol=1e-5)
     assert float(beta[0]) == 0.0 and float(beta[1]) > 0.05 and float(beta[2]) < -0.05
