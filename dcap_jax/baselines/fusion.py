@@ -29,6 +29,14 @@ the wheel noise acts along the track), and what the odometry cannot explain is a
 lateral slip across the track (``pos_process``), the hitch model's own one-step error
 (``beta_process``), the pitch/roll, scale and gyro-bias walks.
 
+The start articulation is two hypotheses (a two-component Gaussian sum, both filters run side
+by side): the training prior (``beta_mean``, ``beta_std``), and the steady state of the first
+odometry sample's curvature (:func:`steady_state_articulation`; ``beta_ss_share`` of training
+clips start near it, spread ``beta_ss_std``). Each is weighed by how well it explains the reports
+so far (the bounded likelihood of :func:`gated_update`); the output is the moment-matched mixture.
+A clip's first frame otherwise knows the tractor's yaw, and so the articulation, only from one
+GNSS heading. With no report at all the weights stay at the prior shares.
+
 Per frame, :func:`fuse` predicts the state from the interval's odometry (wheel speed and tractor
 gyro, the same RK4 of the hitch model as :func:`hitch.hitch_kinematics`) and then updates it with
 each source that reports, in order: the tractor GNSS unit (antenna xy, heading), the trailer unit
