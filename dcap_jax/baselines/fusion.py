@@ -307,8 +307,9 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
     per source ``(T, ...)``; ``valids``: per source ``(T,)`` bool; ``gates``: per source scalars
     (``jnp.inf`` disables gating). Where ``u_valid (T,)`` is False the step holds ``x`` and adds
     ``hold_Q`` instead of predicting. ``Q_fn(x, u) -> (n, n)``, if given, is added to ``Q`` (process
-    noise that depends on the state and input, e.g. :func:`process_cov`). With linear ``f``, ``r_i``, infinite gates and every source
-    valid this is the Kalman filter with sequential updates (tests compare with filterpy).
+    noise that depends on the state and input, e.g. :func:`process_cov`). With linear ``f``, ``r_i``,
+    infinite gates and every source valid this is the Kalman filter with sequential updates (tests
+    compare with filterpy).
     Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``, and with ``with_loglik`` a
     fifth ``loglik (T,)``: each step's summed :func:`gated_update` log-likelihoods.
     """
@@ -443,7 +444,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
 
     def run(x_init, P_init):
         return gated_ekf(
-            lambda x, u: predict_state(x, u, geom, dt), (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
+            lambda x, u: predict_state(x, u, geom, dt),
+            (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
             x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap), us,
             (z_tr, z_tl, dcap_pose), (v_tr, v_tl, v_dc), (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap),
             hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
