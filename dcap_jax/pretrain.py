@@ -80,9 +80,10 @@ class PretrainConfig:
     heads: HeadsConfig = HeadsConfig()
     data_root: str = "data/default_dense"
     generate_preset: str = "default"  # what `make pretrain` generates (with --dense) when data_root is missing
+    generate_args: tuple[str, ...] = ()  # extra generator flags then, e.g. ("--rig", "mirror")
     split: str = "train"
     val_split: str = "val"
-    batch_size: int = 8  # frames per step, each with all 6 cameras
+    batch_size: int = 8  # frames per step, each with all the rig's cameras (model.num_cams of them)
     num_steps: int = 2000
     learning_rate: float = 1e-3
     warmup_steps: int = 100
@@ -168,7 +169,8 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
                 max_frames: int = 0, scenes: list[str] | None = None) -> dict[str, np.ndarray]:
     """Every frame of ``split`` (of its ``scenes`` only, when given) with its dense labels, in memory.
 
-    Returns ``images (N, S, H, W, 3)`` uint8 at ``image_size`` (bilinear, as :mod:`dcap_jax.data`),
+    S is the export's rig (:func:`export_cameras`: 6 for the paper's, 8 for the mirror rig). Returns
+    ``images (N, S, H, W, 3)`` uint8 at ``image_size`` (bilinear, as :mod:`dcap_jax.data`),
     ``depth (N, S, h', w')`` float32 m (0: no surface) and ``seg (N, S, h', w')`` int32 sampled at
     the ``out_hw`` pixel centres, ``pose_enc (N, S, 7)`` each camera in CAM_FRONT's frame, and
     ``T_front_cam (N, S, 4, 4)``.
@@ -192,9 +194,10 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
         rows = rows[np.linspace(0, rows.size - 1, min(max_frames, rows.size)).astype(np.int64)]
     H, W = image_size
     h, w = out_hw
-    images = np.empty((rows.size, 6, H, W, 3), np.uint8)
-    depth = np.empty((rows.size, 6, h, w), np.float32)
-    seg = np.empty((rows.size, 6, h, w), np.int32)
+    s = len(index.cameras)
+    images = np.empty((rows.size, s, H, W, 3), np.uint8)
+    depth = np.empty((rows.size, s, h, w), np.float32)
+    seg = np.empty((rows.size, s, h, w), np.int32)
     dense_of: dict[int, Any] = {}
     for k, g in enumerate(rows):
         si = int(index.scene_index[g])
@@ -218,7 +221,7 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
 
     # PIL decodes and resizes without the GIL: threads use every core.
     with concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-        list(pool.map(decode, [(k, c) for k in range(rows.size) for c in range(6)]))
+        list(pool.map(decode, [(k, c) for k in range(rows.size) for c in range(s)]))
     T_tc = index.T_tractor_cam[rows]
     with jax.enable_x64(True):
         T_front_cam = np.asarray(geo.relative(jnp.asarray(T_tc[:, :1]), jnp.asarray(T_tc)))
@@ -324,14 +327,32 @@ _predict_jit = jax.jit(predict, static_argnames="spec")
 # --------------------------------------------------------------------------------------------
 
 
-def dense_metrics(pred: dict, frames: dict, num_classes: int, baseline_T: np.ndarray | None = None) -> dict:
+def export_cameras(root: str) -> tuple[str, ...]:
+    """The camera names of the export at ``root`` in camera-axis order (its rig preset's)."""
+    return tuple(reader.load_frame_index(root, check=False).cameras)
+
+
+def rig_cameras(num_cams: int) -> tuple[str, ...]:
+    """The camera names of the rig preset (``rig.RIGS``) with ``num_cams`` cameras."""
+    found = [r.cameras for r in rig.RIGS.values() if r.num_cams == num_cams]
+    if len(found) != 1:
+        raise ValueError(f"{len(found)} rig presets have {num_cams} cameras "
+                         f"({', '.join(f'{r.name}: {r.num_cams}' for r in rig.RIGS.values())}); pass cameras=")
+    return found[0]
+
+
+def dense_metrics(pred: dict, frames: dict, num_classes: int, baseline_T: np.ndarray | None = None,
+                  cameras: tuple[str, ...] = rig.CAMERA_NAMES) -> dict:
     """Depth abs-rel and delta < 1.25 (pixels with a surface), seg mIoU (classes present in either)
     and IoU of the truck's classes, camera pose errors per camera in CAM_FRONT's frame.
 
     ``baseline_T (S, 4, 4)``: a constant pose per camera (e.g. the training mean) scored the same way.
+    ``cameras``: the names of the S cameras (the keys of the per-camera figures).
     """
     from dcap_jax import metrics
 
+    if len(cameras) != frames["T_front_cam"].shape[1]:
+        raise ValueError(f"{len(cameras)} camera names {cameras} for {frames['T_front_cam'].shape[1]} cameras")
     d, g = pred["depth"], frames["depth"]
     m = g > 0
     rel = np.abs(d[m] - g[m]) / g[m]
@@ -345,7 +366,7 @@ def dense_metrics(pred: dict, frames: dict, num_classes: int, baseline_T: np.nda
     out["seg_miou"] = float(np.nanmean(iou))
     out["seg_pixel_acc"] = float(inter.sum() / conf.sum())
     out["seg_iou"] = [None if math.isnan(v) else float(v) for v in iou]
-    for c, name in enumerate(rig.CAMERA_NAMES):
+    for c, name in enumerate(cameras):
         e = metrics.pose_errors(pred["T_front_cam"][:, c], frames["T_front_cam"][:, c])
         out[f"{name}_dT"], out[f"{name}_rra_rad"] = float(e["dT"].mean()), float(e["rra_rad"].mean())
         if baseline_T is not None:
@@ -378,11 +399,12 @@ def predict_frames(params: Any, spec: PretrainSpec, images: np.ndarray, batch: i
 
 
 def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | None = None,
-             val_frames: dict | None = None) -> tuple[PretrainState, dict]:
+             val_frames: dict | None = None, cameras: tuple[str, ...] | None = None) -> tuple[PretrainState, dict]:
     """Train ``cfg`` and save the final state to ``run_dir``; returns it and the val metrics.
 
     ``frames`` / ``val_frames``: :func:`load_frames` outputs (loaded from ``cfg.data_root`` when None;
-    tests pass synthetic ones). ``val_frames`` may be empty (``{}``) to skip validation.
+    tests pass synthetic ones). ``val_frames`` may be empty (``{}``) to skip validation. ``cameras``:
+    the names of their S cameras (default: those of the rig preset with S cameras, :func:`rig_cameras`).
     """
     cfg.validate()
     model_cfg = cfg.model_config()
@@ -391,6 +413,12 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
         frames = load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
     if val_frames is None:
         val_frames = load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
+    s = frames["images"].shape[1]
+    cameras = rig_cameras(s) if cameras is None else cameras
+    if s != model_cfg.num_cams:
+        # The encoder would run, but the model that loads it would be trained on another rig.
+        raise ValueError(f"the frames have {s} cameras, the model expects model.num_cams={model_cfg.num_cams}; "
+                         f"set model.num_cams={s} (the mirror rig has 8)")
     n = len(frames["images"])
     if n < cfg.batch_size:
         raise ValueError(f"{n} training frames, fewer than batch_size {cfg.batch_size}")
@@ -416,7 +444,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
     val = {}
     if val_frames:
         pred = predict_frames(state.params, spec, val_frames["images"])
-        val = dense_metrics(pred, val_frames, cfg.heads.num_classes, mean_pose(frames["T_front_cam"]))
+        val = dense_metrics(pred, val_frames, cfg.heads.num_classes, mean_pose(frames["T_front_cam"]), tuple(cameras))
     val["train_seconds"] = train_s
     save(run_dir, state, cfg, val, history)
     return state, val

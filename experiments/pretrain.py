@@ -33,20 +33,20 @@ log = logging.getLogger("experiments.pretrain")
 
 
 def ensure_dense_dataset(cfg: pt.PretrainConfig) -> None:
-    """Generate ``cfg.data_root`` (``generate_preset`` with ``--dense``) when it is missing."""
+    """Generate ``cfg.data_root`` (``generate_preset`` with ``--dense`` and ``generate_args``) when it is missing."""
     if os.path.isdir(cfg.data_root):
         return
     cmd = [sys.executable, "-m", "articulated_sim.dataset", "--preset", cfg.generate_preset, "--out", cfg.data_root,
-           "--dense"]
+           "--dense", *cfg.generate_args]
     log.info("dataset %s not found; generating it: %s", cfg.data_root, " ".join(cmd))
     subprocess.run(cmd, check=True)
 
 
 def prediction_png(path: str, frames: dict, pred: dict, i: int) -> None:
-    """One frame: per camera a row RGB | depth true | depth predicted | classes true | predicted."""
+    """One frame: per camera (rig order) a row RGB | depth true | depth predicted | classes true | predicted."""
     h, w = frames["depth"].shape[2:]
     rows = []
-    for c in range(len(CAMERA_NAMES)):
+    for c in range(frames["depth"].shape[1]):
         rgb = np.asarray(Image.fromarray(frames["images"][i, c]).resize((w, h), Image.BILINEAR))
         tiles = [rgb, viz.colorize_depth(frames["depth"][i, c]), viz.colorize_depth(pred["depth"][i, c]),
                  viz.colorize_seg(frames["seg"][i, c]), viz.colorize_seg(pred["seg"][i, c])]
@@ -57,43 +57,44 @@ def prediction_png(path: str, frames: dict, pred: dict, i: int) -> None:
     os.replace(tmp, path)
 
 
-def summary_table(val: dict) -> str:
+def _iou(val: dict, name: str) -> str:
+    v = val["seg_iou"][SEG_CLASSES.index(name)]
+    return "- (in no validation pixel, true or predicted)" if v is None else f"{v:.3f}"
+
+
+def summary_table(val: dict, cameras: tuple[str, ...] = CAMERA_NAMES) -> str:
     lines = [f"depth abs-rel {val['depth_abs_rel']:.3f}, delta<1.25 {val['depth_delta1']:.3f}; "
              f"segmentation mIoU {val['seg_miou']:.3f} (pixel accuracy {val['seg_pixel_acc']:.3f}); "
-             f"IoU tractor {val['seg_iou'][SEG_CLASSES.index('tractor')]:.3f}",
+             f"IoU tractor {_iou(val, 'tractor')}, trailer {_iou(val, 'trailer')}",
              "", "| Camera (in CAM_FRONT) | ΔT (m) | RRA (rad) | mean training pose ΔT (m) | RRA (rad) |",
              "|---|---|---|---|---|"]
-    for name in CAMERA_NAMES[1:]:
+    for name in cameras[1:]:
         lines.append(f"| {name} | {val[f'{name}_dT']:.3f} | {val[f'{name}_rra_rad']:.4f} | "
                      f"{val[f'{name}_mean_pose_dT']:.3f} | {val[f'{name}_mean_pose_rra_rad']:.4f} |")
     return "\n".join(lines)
 
 
 def record_table(path: str, cfg: pt.PretrainConfig, val_frames: dict, pred: dict, val: dict, T_mean: np.ndarray,
-                 command: str, date: str) -> dict:
+                 command: str, date: str, cameras: tuple[str, ...] = CAMERA_NAMES) -> dict:
     """Write ``pretrain_<data>_<split>`` into ``path`` (docs/results.json): CAM_BACK's pose from the
     pretrained camera head against the training mean pose, the dense figures as notes."""
     from dcap_jax import metrics
     from experiments import results_doc
 
-    c = CAMERA_NAMES.index("CAM_BACK")
+    c = cameras.index("CAM_BACK")
     gt = val_frames["T_front_cam"][:, c]
     rows = {"Camera head on the pretrained encoder (CAM_BACK in CAM_FRONT)":
             metrics.summarize(metrics.pose_errors(pred["T_front_cam"][:, c], gt)),
             "Mean training pose of CAM_BACK (all trailer types)":
             metrics.summarize(metrics.pose_errors(np.broadcast_to(T_mean[c], gt.shape), gt))}
-    def iou(name: str) -> str:
-        v = val["seg_iou"][SEG_CLASSES.index(name)]
-        return "- (in no validation pixel, true or predicted)" if v is None else f"{v:.3f}"
-
     notes = [f"Depth (pixels with a surface, {val_frames['depth'].shape[2]} x {val_frames['depth'].shape[3]} maps): "
              f"abs-rel {val['depth_abs_rel']:.3f}, delta < 1.25 {val['depth_delta1']:.3f}.",
              f"Segmentation: mIoU {val['seg_miou']:.3f} over the classes present, pixel accuracy "
-             f"{val['seg_pixel_acc']:.3f}; IoU tractor {iou('tractor')}, trailer {iou('trailer')}.",
+             f"{val['seg_pixel_acc']:.3f}; IoU tractor {_iou(val, 'tractor')}, trailer {_iou(val, 'trailer')}.",
              "Other cameras, ΔT m / RRA rad (mean training pose in brackets): " + "; ".join(
                  f"{n} {val[f'{n}_dT']:.2f} / {val[f'{n}_rra_rad']:.3f} ({val[f'{n}_mean_pose_dT']:.2f} / "
-                 f"{val[f'{n}_mean_pose_rra_rad']:.3f})" for n in CAMERA_NAMES[1:] if n != "CAM_BACK") + ".",
-             f"Pretraining: {cfg.num_steps} steps of {cfg.batch_size} frames x 6 cameras, "
+                 f"{val[f'{n}_mean_pose_rra_rad']:.3f})" for n in cameras[1:] if n != "CAM_BACK") + ".",
+             f"Pretraining: {cfg.num_steps} steps of {cfg.batch_size} frames x {len(cameras)} cameras, "
              f"{val['train_seconds'] / 60:.1f} min of training on the shared CPU."]
     table = results_doc.make_table(
         f"pretrain_{os.path.basename(cfg.data_root.rstrip('/'))}_{cfg.val_split}",
@@ -124,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or os.path.join("runs", cfg.name)
     model_cfg = cfg.model_config()
     out_hw = output_size(model_cfg, cfg.heads)
+    cameras = pt.export_cameras(cfg.data_root)
     frames = pt.load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
     val_frames = pt.load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
     log.info("loaded %d training and %d validation frames in %.0f s", len(frames["images"]),
@@ -133,10 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         with open(os.path.join(run_dir, "pretrain_metrics.json")) as f:
             train_s = json.load(f)["val"]["train_seconds"]
         pred = pt.predict_frames(state.params, state.spec, val_frames["images"])
-        val = pt.dense_metrics(pred, val_frames, cfg.heads.num_classes, pt.mean_pose(frames["T_front_cam"]))
+        val = pt.dense_metrics(pred, val_frames, cfg.heads.num_classes, pt.mean_pose(frames["T_front_cam"]), cameras)
         val["train_seconds"] = train_s
     else:
-        state, val = pt.pretrain(cfg, run_dir, frames, val_frames)
+        state, val = pt.pretrain(cfg, run_dir, frames, val_frames, cameras)
         pred = pt.predict_frames(state.params, state.spec, val_frames["images"])
     png = os.path.join(run_dir, "val_predictions.png")
     prediction_png(png, val_frames, pred, 0)
@@ -144,10 +146,10 @@ def main(argv: list[str] | None = None) -> int:
         command = "python -m experiments.pretrain " + " ".join(
             [f"--config {args.config}"] * (args.config != "pretrain") + [f"--set {a}" for a in args.set])
         record_table(args.record, cfg, val_frames, pred, val, pt.mean_pose(frames["T_front_cam"]), command.strip(),
-                     args.date)
+                     args.date, cameras)
     print(f"\n{cfg.name}: {cfg.num_steps} steps on {len(frames['images'])} training frames of {cfg.data_root}; "
           f"split '{cfg.val_split}' ({len(val_frames['images'])} frames)\n")
-    print(summary_table(val))
+    print(summary_table(val, cameras))
     print(f"\nwrote {run_dir}/checkpoints, {run_dir}/pretrain_metrics.json, {png}")
     print(f"pretraining {val['train_seconds'] / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min")
     print(json.dumps({k: v for k, v in val.items() if k != "seg_iou"}))

@@ -61,6 +61,21 @@ def test_load_frames_reads_the_split_and_poses_in_cam_front(dense_export):
                                                                       for i in range(n_train)]), atol=1e-4)
 
 
+def test_pretraining_takes_the_mirror_rig_and_refuses_a_camera_count_mismatch(dense_export, tmp_path):
+    cfg = PCFG.model_config()
+    hw = output_size(cfg, PCFG.heads)
+    six = {sp: pt.load_frames(dense_export, sp, cfg.image_size, hw) for sp in ("train", "val")}
+    # Eight cameras: the paper's six plus two cab cameras (copies of the front-left / front-right ones).
+    eight = {sp: {k: np.concatenate([v, v[:, 1:3]], axis=1) for k, v in f.items()} for sp, f in six.items()}
+    mirror = dataclasses.replace(PCFG, model={**MODEL, "num_cams": 8}, num_steps=1)
+    _, val = pt.pretrain(mirror, tmp_path / "mirror", eight["train"], eight["val"])
+    assert pt.rig_cameras(8)[6:] == ("CAM_MIRROR_LEFT", "CAM_MIRROR_RIGHT")
+    assert np.isfinite(val["CAM_MIRROR_LEFT_dT"]) and val["CAM_MIRROR_RIGHT_mean_pose_dT"] == pytest.approx(
+        val["CAM_FRONT_RIGHT_mean_pose_dT"])
+    with pytest.raises(ValueError, match="model.num_cams=6"):
+        pt.pretrain(mirror, tmp_path / "bad", six["train"], six["val"])
+
+
 def test_export_without_dense_labels_is_named(tmp_path):
     root = str(tmp_path / "plain")
     synthetic.write_synthetic_dataset(root, num_scenes=2, num_frames=3)
