@@ -42,6 +42,10 @@ class HeadsConfig:
     features: int = 32  # DPT channels
     upsample: int = 2  # output maps at 2^upsample x the patch grid
     pose_hidden: int = 128
+    # The camera head learns a bias per camera index: which camera a token belongs to is then not
+    # the token's job (views of the same street look alike), only the pose that varies, so the
+    # trailer cameras' tokens must carry the articulation. Off: the checkpoints made before it.
+    camera_bias: bool = False
 
     def validate(self) -> None:
         if self.num_classes < 2 or self.features < 1 or self.upsample < 0 or self.pose_hidden < 1:
@@ -50,14 +54,20 @@ class HeadsConfig:
 
 
 class CameraPoseHead(nn.Module):
-    """``tokens (N, S, C)`` -> ``pose_enc (N, S, 7)``: translation (scaled) and a unit quaternion."""
+    """``tokens (N, S, C)`` -> ``pose_enc (N, S, 7)``: translation (scaled) and a unit quaternion.
+
+    ``camera_bias``: a learned ``(S, hidden)`` bias per camera index after the first layer."""
 
     hidden: int
+    camera_bias: bool = False
 
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
         x = nn.LayerNorm(epsilon=LN_EPS, name="norm")(tokens)
-        x = nn.gelu(nn.Dense(self.hidden, name="fc1")(x), approximate=False)
+        x = nn.Dense(self.hidden, name="fc1")(x)
+        if self.camera_bias:
+            x = x + self.param("camera_bias", nn.initializers.zeros, (tokens.shape[-2], self.hidden))
+        x = nn.gelu(x, approximate=False)
         # Starts at the identity rotation, so the first steps do not fight a random quaternion.
         out = nn.Dense(7, kernel_init=nn.initializers.zeros, name="fc2")(x)
         q = out[..., 3:] + jnp.array([1.0, 0.0, 0.0, 0.0])
@@ -112,7 +122,7 @@ class GeometryNet(nn.Module):
 
     def setup(self):
         self.encoder = Encoder(self.cfg)
-        self.camera = CameraPoseHead(self.heads.pose_hidden)
+        self.camera = CameraPoseHead(self.heads.pose_hidden, self.heads.camera_bias)
         self.depth = DPTHead(self.heads.features, 2, self.heads.upsample)
         self.seg = DPTHead(self.heads.features, self.heads.num_classes, self.heads.upsample)
 

@@ -22,4 +22,5 @@ from experiments.configs import pretrain
 def get_config():
     cfg = pretrain.get_config()
     return dataclasses.replace(cfg, name="pretrain_mirror", model={**cfg.model, "num_cams": 8},
-                               data_root="data/default_mirror_dense", generate_args=("--rig", "mirror"))
+                               data_root="data/default_mirror_dense", generate_args=("--rig", "mirror"),
+                               heads=dataclasses.replace(cfg.heads, camera_bias=True))

@@ -7,13 +7,14 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from articulated_sim.nuscenes import export, synthetic
 from dcap_jax import configs, data
 from dcap_jax import pretrain as pt
 from dcap_jax import train as tr
-from dcap_jax.models.geometry_heads import output_size
+from dcap_jax.models.geometry_heads import CameraPoseHead, output_size
 from dcap_jax.stt4at import geometry as geo
 
 IMAGE = (16, 32)
@@ -74,6 +75,27 @@ def test_pretraining_takes_the_mirror_rig_and_refuses_a_camera_count_mismatch(de
         val["CAM_FRONT_RIGHT_mean_pose_dT"])
     with pytest.raises(ValueError, match="model.num_cams=6"):
         pt.pretrain(mirror, tmp_path / "bad", six["train"], six["val"])
+
+
+def test_camera_bias_lets_the_head_tell_cameras_with_the_same_token_apart():
+    tokens = jnp.tile(jax.random.normal(jax.random.PRNGKey(1), (1, 1, 8)), (2, 3, 1))  # three cameras, one token
+    target = jnp.tile(jnp.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                                 [0.0, 0.0, 2.0, 1.0, 0.0, 0.0, 0.0]])[None], (2, 1, 1))
+    fits = {}
+    for bias in (False, True):
+        head = CameraPoseHead(16, camera_bias=bias)
+        params = head.init(jax.random.PRNGKey(0), tokens)
+        assert ("camera_bias" in params["params"]) == bias
+        opt = optax.adam(3e-2)
+        st = opt.init(params)
+        loss = lambda p: jnp.abs(head.apply(p, tokens)[..., :3] - target[..., :3]).mean()  # noqa: E731
+        for _ in range(150):
+            g = jax.grad(loss)(params)
+            upd, st = opt.update(g, st)
+            params = optax.apply_updates(params, upd)
+        fits[bias] = float(loss(params))
+    # Without the bias every camera gets one pose (the best is the median: error 1/3 m per axis-mean).
+    assert fits[False] > 0.3 and fits[True] < 0.1
 
 
 def test_export_without_dense_labels_is_named(tmp_path):
