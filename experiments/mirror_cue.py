@@ -1,0 +1,159 @@
+"""The articulation read from the mirror views' trailer mask, with the kinematic prior: a vision cue.
+
+    python -m experiments.mirror_cue --pretrained runs/pretrain_mirror_cb --split val
+    python -m experiments.mirror_cue --pretrained runs/pretrain_mirror_cb --split test --record docs/results.json
+
+The encoder pretrained on the mirror rig's dense frames (experiments/configs/pretrain_mirror.py)
+segments the trailer's own body in CAM_MIRROR_LEFT / CAM_MIRROR_RIGHT (val IoU 0.88); its camera
+tokens, which dCAP reads, do not carry the articulation (a ridge probe on them is no better than
+the training mean), but the mask does: where the trailer's flank sits in the two views moves with
+the articulation. Per frame:
+
+1. ``profile``: the predicted trailer mask of the two mirror views (16 x 28 maps) averaged over
+   rows and over columns, and the squares of those shares (the image position is not linear in
+   the angle) -> ``(N, F)``;
+2. a ridge regression fitted on the *training* split (its true articulation) maps it to the
+   articulation ``beta_img``;
+3. the kinematic prior integrated from zero over the ego motion since the clip start
+   (``kin = (beta_kin, sensitivity)``, :mod:`dcap_jax.truck_inputs`) is linear in the unknown
+   start: ``beta = beta_kin + sensitivity * beta_0``; ``beta_0`` is estimated causally, by least
+   squares over the clip's frames so far, from ``beta_img - beta_kin``;
+4. ``T_front_rear = T_front_kingpin @ R_hitch(0, 0, -beta) @ T_kingpin_rear`` through the lever
+   arms measured on the training scenes (:func:`dcap_jax.baselines.hitch.front_rear_from_hitch`).
+
+Inputs at test time: the images and the ego motion (no GNSS), as dCAP's. The ridge strength is
+chosen on val. The images are read at the encoder's 64 x 112 through the pretraining loader.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+from articulated_sim.types import SEG_CLASSES
+from dcap_jax import metrics
+from dcap_jax import pretrain as pt
+from dcap_jax.baselines import hitch
+from dcap_jax.models.geometry_heads import output_size
+from dcap_jax.stt4at import reader, rig
+from dcap_jax.truck_inputs import truck_inputs
+
+log = logging.getLogger("experiments.mirror_cue")
+MIRROR_CAMS = ("CAM_MIRROR_LEFT", "CAM_MIRROR_RIGHT")
+
+
+def profile(seg: np.ndarray, cams: tuple[int, ...], trailer_class: int) -> np.ndarray:
+    """Row and column shares of the trailer class in views ``cams``, and their squares.
+    ``seg (N, S, h, w)`` int -> ``(N, 2 len(cams) (h + w))``."""
+    m = (seg[:, list(cams)] == trailer_class).astype(np.float64)
+    x = np.concatenate([m.mean(2).reshape(len(m), -1), m.mean(3).reshape(len(m), -1)], axis=1)
+    return np.concatenate([x, x**2], axis=1)
+
+
+def fit_ridge(X: np.ndarray, y: np.ndarray, lam: float):
+    """Ridge on standardized features; returns ``predict(Z) -> (M,)``. ``X (N, F)``, ``y (N,)``."""
+    mu, sd = X.mean(0), X.std(0) + 1e-6
+    A = (X - mu) / sd
+    w = np.linalg.solve(A.T @ A + lam * np.eye(A.shape[1]), A.T @ (y - y.mean()))
+    return lambda Z: ((Z - mu) / sd) @ w + y.mean()
+
+
+def causal_start(beta_img: np.ndarray, kin: np.ndarray, scene: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """The articulation per frame: the kinematic prior with its start fitted by least squares to
+    ``beta_img`` over the clip's frames up to and including this one.
+
+    ``beta_img (N,)``, ``kin (N, 2)`` = (beta from a zero start, d beta / d beta_0), ``scene``,
+    ``frame (N,)`` -> ``(N,)`` rad."""
+    k, s = kin[:, 0].astype(np.float64), kin[:, 1].astype(np.float64)
+    out = np.empty_like(k)
+    for sc in np.unique(scene):
+        ii = np.flatnonzero(scene == sc)
+        ii = ii[np.argsort(frame[ii])]
+        beta0 = np.cumsum(s[ii] * (beta_img[ii] - k[ii])) / (np.cumsum(s[ii] ** 2) + 1e-9)
+        out[ii] = k[ii] + s[ii] * beta0
+    return out
+
+
+def front_rear(beta: np.ndarray, arms: np.ndarray) -> np.ndarray:
+    """``beta (N,)`` rad, ``arms (N, 2, 4, 4)`` -> ``T_front_rear (N, 4, 4)`` (no roll or pitch)."""
+    rpy = jnp.stack([jnp.zeros(len(beta)), jnp.zeros(len(beta)), -jnp.asarray(beta)], axis=-1)
+    return np.asarray(hitch.front_rear_from_hitch(hitch.hitch_rotation(rpy), jnp.asarray(arms)), np.float64)
+
+
+def run(pretrained: str, split: str, lams: tuple[float, ...]) -> dict:
+    """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs."""
+    state = pt.restore(pretrained)
+    spec = state.spec
+    with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
+        root = json.load(f)["pretrain"]["data_root"]
+    index = reader.load_frame_index(root, check=False)
+    cams = tuple(index.cameras.index(c) for c in MIRROR_CAMS if c in index.cameras)
+    if len(cams) != len(MIRROR_CAMS):
+        raise ValueError(f"{root} has no mirror cameras ({index.cameras}); generate it with --rig mirror --dense")
+    splits = reader.read_splits(root)
+    trailer = SEG_CLASSES.index("trailer")
+    hw = output_size(spec.model, spec.heads)
+    feats, rows = {}, {}
+    for sp in ("train", split):
+        frames = pt.load_frames(root, sp, spec.model.image_size, hw)
+        feats[sp] = profile(pt.predict_frames(state.params, spec, frames["images"])["seg"], cams, trailer)
+        rows[sp] = index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))
+    truck = truck_inputs(root, index)
+    r = rows[split]
+    y, gt = index.articulation[r], index.T_front_rear[r]
+    out = {"rows": {}, "articulation_mae": {}, "n": len(r), "data": root}
+    beta_zero = truck["kin"][r, 0].astype(np.float64)
+    out["articulation_mae"]["kinematic prior from zero"] = float(np.abs(beta_zero - y).mean())
+    out["rows"]["Hitch kinematics from the ego motion, started at zero (no image)"] = metrics.summarize(
+        metrics.pose_errors(front_rear(beta_zero, truck["arms"][r]), gt))
+    for lam in lams:
+        beta_img = fit_ridge(feats["train"], index.articulation[rows["train"]], lam)(feats[split])
+        beta = causal_start(beta_img, truck["kin"][r], index.scene_index[r], index.frame_index[r])
+        for name, b in ((f"mirror-view trailer mask, per frame (ridge {lam:g})", beta_img),
+                        (f"mirror-view trailer mask + kinematic prior, causal start (ridge {lam:g})", beta)):
+            out["articulation_mae"][name] = float(np.abs(b - y).mean())
+            out["rows"][name] = metrics.summarize(metrics.pose_errors(front_rear(b, truck["arms"][r]), gt))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pretrained", required=True, help="pretraining run on a mirror-rig dense export")
+    p.add_argument("--split", default="val", choices=("val", "test"))
+    p.add_argument("--lam", default="1,10,100", help="comma-separated ridge strengths")
+    p.add_argument("--record", help="results file (docs/results.json) to write the table into")
+    p.add_argument("--table-id", default=None)
+    p.add_argument("--date", default=time.strftime("%Y-%m-%d", time.gmtime()))
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    res = run(a.pretrained, a.split, tuple(float(v) for v in a.lam.split(",")))
+    print(f"split '{a.split}' of {res['data']} ({res['n']} frames)\n")
+    print("| Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) | articulation MAE (rad) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, s in res["rows"].items():
+        key = "kinematic prior from zero" if name.startswith("Hitch kinematics") else name
+        print(f"| {name} | {s['dT']:.3f} | {s['dx']:.3f} | {s['dy']:.3f} | {s['dz']:.3f} | {s['rra_rad']:.3f} | "
+              f"{res['articulation_mae'][key]:.4f} |")
+    if a.record:
+        from experiments import results_doc
+
+        cmd = f"python -m experiments.mirror_cue --pretrained {a.pretrained} --split {a.split} --lam {a.lam}"
+        notes = ["Articulation MAE (rad): " + "; ".join(f"{k} {v:.4f}" for k, v in res["articulation_mae"].items())
+                 + "."]
+        table = results_doc.make_table(a.table_id or f"mirror_cue_{a.split}",
+                                       "Articulation from the mirror views' trailer mask (pretrained seg head) "
+                                       "with the kinematic prior", res["rows"], split=a.split, data=res["data"],
+                                       command=cmd, date=a.date, notes=notes)
+        results_doc.record(a.record, table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
