@@ -233,3 +233,14 @@ def test_make_pretrain_config_fits_the_default_config_encoder():
     assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(default)
     with pytest.raises(ValueError, match="not PretrainConfig"):
         experiment_configs.load("default", pt.PretrainConfig)
+
+
+def test_mirror_pretrain_config_fits_the_mirror_config_encoder():
+    from experiments import configs as experiment_configs
+    from experiments.configs import pretrain_mirror as module
+
+    cfg = experiment_configs.load("pretrain_mirror", pt.PretrainConfig)
+    assert "Run" in module.__doc__ and "Expect" in module.__doc__
+    assert cfg.model_config().num_cams == 8 and cfg.heads.camera_bias and cfg.generate_args == ("--rig", "mirror")
+    mirror = experiment_configs.load("mirror").model_config()
+    assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(mirror)
