@@ -23,6 +23,11 @@ the articulation. Per frame:
 
 Inputs at test time: the images and the ego motion (no GNSS), as dCAP's. The ridge strength is
 chosen on val. The images are read at the encoder's 64 x 112 through the pretraining loader.
+
+``--diagnose`` also prints what explains the result, none of it an input of the method: the same
+ridge on the export's *true* trailer masks, the mirror-view trailer IoU of the head, and a ridge
+probe from the frozen camera tokens (what dCAP reads; pretrained and random encoder) to the
+articulation.
 """
 
 from __future__ import annotations
@@ -87,6 +92,49 @@ def front_rear(beta: np.ndarray, arms: np.ndarray) -> np.ndarray:
     return np.asarray(hitch.front_rear_from_hitch(hitch.hitch_rotation(rpy), jnp.asarray(arms)), np.float64)
 
 
+def token_probe(params, model_cfg, images: dict, y: dict, split: str, lam: float) -> float:
+    """Val MAE (rad) of a ridge from the frozen encoder's camera tokens of every camera to the
+    articulation, fitted on ``images["train"]``. ``images[sp] (N, S, H, W, 3)`` uint8, ``y[sp] (N,)``."""
+    import jax
+
+    from dcap_jax.models.encoder import Encoder
+
+    enc = jax.jit(lambda p, x: Encoder(model_cfg).apply({"params": p}, x.astype(jnp.float32) / 255.0))
+    tok = {sp: np.concatenate([np.asarray(enc(params, jnp.asarray(im[i : i + 16]))) for i in range(0, len(im), 16)])
+           for sp, im in images.items()}
+    flat = {sp: t.reshape(len(t), -1).astype(np.float64) for sp, t in tok.items()}
+    return float(np.abs(fit_ridge(flat["train"], y["train"], lam)(flat[split]) - y[split]).mean())
+
+
+def diagnose(state, root: str, split: str, lam: float) -> dict:
+    """The figures of ``--diagnose`` (module docstring) on ``split``."""
+    import jax
+
+    from dcap_jax.models.encoder import Encoder
+
+    spec = state.spec
+    index = reader.load_frame_index(root, check=False)
+    splits = reader.read_splits(root)
+    cams = tuple(index.cameras.index(c) for c in MIRROR_CAMS)
+    trailer = SEG_CLASSES.index("trailer")
+    frames = {sp: pt.load_frames(root, sp, spec.model.image_size, output_size(spec.model, spec.heads))
+              for sp in ("train", split)}
+    y = {sp: index.articulation[index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))] for sp in frames}
+    true = {sp: profile(f["seg"], cams, trailer) for sp, f in frames.items()}
+    pred = pt.predict_frames(state.params, spec, frames[split]["images"])["seg"][:, list(cams)] == trailer
+    gt = frames[split]["seg"][:, list(cams)] == trailer
+    h, w = spec.model.image_size
+    rand = Encoder(spec.model).init(jax.random.PRNGKey(0), jnp.zeros((1, spec.model.num_cams, h, w, 3)))["params"]
+    images = {sp: f["images"] for sp, f in frames.items()}
+    return {"true-mask ridge MAE (rad)": float(np.abs(fit_ridge(true["train"], y["train"], lam)(true[split])
+                                                      - y[split]).mean()),
+            "mirror-view trailer IoU": float((pred & gt).sum() / max((pred | gt).sum(), 1)),
+            "token probe MAE, pretrained encoder (rad)": token_probe(state.params["params"]["encoder"], spec.model,
+                                                                      images, y, split, 1000.0),
+            "token probe MAE, random encoder (rad)": token_probe(rand, spec.model, images, y, split, 1000.0),
+            "training-mean predictor MAE (rad)": float(np.abs(y[split] - y["train"].mean()).mean())}
+
+
 def run(pretrained: str, split: str, lams: tuple[float, ...]) -> dict:
     """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs."""
     state = pt.restore(pretrained)
@@ -131,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--record", help="results file (docs/results.json) to write the table into")
     p.add_argument("--table-id", default=None)
     p.add_argument("--date", default=time.strftime("%Y-%m-%d", time.gmtime()))
+    p.add_argument("--diagnose", action="store_true", help="also print the true-mask ridge, the trailer IoU and "
+                   "a ridge probe on the camera tokens (first --lam for the masks)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     res = run(a.pretrained, a.split, tuple(float(v) for v in a.lam.split(",")))
@@ -141,6 +191,12 @@ def main(argv: list[str] | None = None) -> int:
         key = "kinematic prior from zero" if name.startswith("Hitch kinematics") else name
         print(f"| {name} | {s['dT']:.3f} | {s['dx']:.3f} | {s['dy']:.3f} | {s['dz']:.3f} | {s['rra_rad']:.3f} | "
               f"{res['articulation_mae'][key]:.4f} |")
+    if a.diagnose:
+        with open(os.path.join(a.pretrained, "pretrain_metrics.json")) as f:
+            root = json.load(f)["pretrain"]["data_root"]
+        lam = float(a.lam.split(",")[0])
+        for k, v in diagnose(pt.restore(a.pretrained), root, a.split, lam).items():
+            print(f"{k}: {v:.4f}")
     if a.record:
         from experiments import results_doc
 

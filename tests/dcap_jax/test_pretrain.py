@@ -244,3 +244,11 @@ def test_mirror_pretrain_config_fits_the_mirror_config_encoder():
     assert cfg.model_config().num_cams == 8 and cfg.heads.camera_bias and cfg.generate_args == ("--rig", "mirror")
     mirror = experiment_configs.load("mirror").model_config()
     assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(mirror)
+
+
+def test_mirror_cue_refuses_an_export_without_mirror_cameras(pretrained):
+    from experiments import mirror_cue
+
+    run, _, _ = pretrained
+    with pytest.raises(ValueError, match="--rig mirror --dense"):
+        mirror_cue.run(str(run), "val", (1.0,))
