@@ -207,8 +207,8 @@ def test_make_pretrain_script_writes_checkpoint_png_and_table(dense_export, tmp_
     cfg_file.write_text(
         "from dcap_jax.pretrain import HeadsConfig, PretrainConfig\n"
         f"def get_config():\n    return PretrainConfig(name='t', model={MODEL!r}, data_root={dense_export!r}, "
-        "heads=HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2, num_steps=2, warmup_steps=1, "
-        "grad_scales=2)\n")
+        "heads=HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2, num_steps=4, warmup_steps=1, "
+        "grad_scales=2)\n")  # PCFG's step spec: the script reuses the fixture's compiled step
     run, results = tmp_path / "run", tmp_path / "results.json"
     assert script.main(["--config", str(cfg_file), "--run-dir", str(run), "--record", str(results)]) == 0
     assert "depth abs-rel" in capsys.readouterr().out
