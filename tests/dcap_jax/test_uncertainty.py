@@ -96,8 +96,19 @@ def test_flag_off_leaves_parameters_and_outputs_unchanged_and_the_readout_leaves
     assert jax.tree.structure(strip(p_on)) == jax.tree.structure(p_off)
     for a, b in zip(jax.tree.leaves(strip(p_on)), jax.tree.leaves(p_off)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    out_off = jax.jit(dcap.DCAP(base).apply)(p_off, images, ego, valid, **extra)
-    out_on = jax.jit(dcap.DCAP(cfg).apply)(p_on, images, ego, valid, **extra)
+    rng = np.random.default_rng(4)
+    T_gt = jnp.asarray(_random_poses(rng, 3, angle=0.05), jnp.float32)
+    spec = configs.LossConfig(w_nll=1.0)
+
+    def grads(model_cfg, params, loss_cfg):
+        """The loss's gradient and the model's outputs (one compiled program per model and loss)."""
+        def f(p):
+            out = dcap.DCAP(model_cfg).apply(p, images, ego, valid, **extra)
+            return tr._pose_loss(out, T_gt, loss_cfg, model_cfg)[0], out
+        return jax.jit(jax.grad(f, has_aux=True))(params)
+
+    g_off, out_off = grads(base, p_off, configs.LossConfig())
+    g_read, out_on = grads(cfg, p_on, spec)
     assert set(out_off) == {"pose_enc"} and set(out_on) == {"pose_enc", "log_scale"}
     np.testing.assert_array_equal(np.asarray(out_on["pose_enc"]), np.asarray(out_off["pose_enc"]))
     assert out_on["log_scale"].shape == (3, 6) and out_on["log_scale"].dtype == jnp.float32
@@ -105,22 +116,10 @@ def test_flag_off_leaves_parameters_and_outputs_unchanged_and_the_readout_leaves
 
     # The read-out (uncertainty_joint=False): the NLL moves the scale head only, so every other
     # gradient is that of the L1 loss without the head; joint: the NLL reaches the pose network.
-    rng = np.random.default_rng(4)
-    T_gt = jnp.asarray(_random_poses(rng, 3, angle=0.05), jnp.float32)
-    spec = configs.LossConfig(w_nll=1.0)
-
-    def grads(model_cfg, params, loss_cfg):
-        def f(p):
-            return tr._pose_loss(dcap.DCAP(model_cfg).apply(p, images, ego, valid, **extra), T_gt, loss_cfg,
-                                 model_cfg)[0]
-        return jax.jit(jax.grad(f))(params)
-
-    g_off = grads(base, p_off, configs.LossConfig())
-    g_read = grads(cfg, p_on, spec)
     assert np.abs(np.asarray(g_read["params"]["refine"]["scale_head"]["fc2"]["kernel"])).max() > 0
     for a, b in zip(jax.tree.leaves(strip(g_read)), jax.tree.leaves(g_off)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    g_joint = grads(dataclasses.replace(cfg, uncertainty_joint=True), p_on, spec)
+    g_joint, _ = grads(dataclasses.replace(cfg, uncertainty_joint=True), p_on, spec)
     diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                for a, b in zip(jax.tree.leaves(strip(g_joint)), jax.tree.leaves(g_off)))
     assert diff > 1e-4
