@@ -430,7 +430,9 @@ def _numpy(tree):
 def _worker_init(compile_cache: str | None) -> None:
     if compile_cache:
         jax.config.update("jax_compilation_cache_dir", compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        # Every worker compiles the same programs: the short compiles are cached too, so a later
+        # worker loads all of them (measured: the 1-vs-2-worker test 95.6 -> 83.3 s of CPU).
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def _build_town(name: str, seed: int, i: int, scenario: scenarios.Scenario) -> towns.Town:
