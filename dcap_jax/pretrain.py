@@ -49,6 +49,7 @@ from flax import struct
 from PIL import Image
 
 from dcap_jax import losses
+from dcap_jax.augment import AugmentConfig, colour_jitter
 from dcap_jax.checkpoint import RunCheckpointer, write_json_atomic
 from dcap_jax.configs import _dataclass_from_dict
 from dcap_jax.models import dcap
@@ -97,6 +98,9 @@ class PretrainConfig:
     seed: int = 0
     log_every: int = 100
     max_val_frames: int = 0  # 0 = the whole validation split
+    # Colour jitter of the input images only (brightness / contrast / saturation; off by default);
+    # crops and camera dropout are refused, they would move or blank pixels under unchanged dense targets.
+    augment: AugmentConfig = AugmentConfig()
 
     def validate(self) -> None:
         checks = [
@@ -107,11 +111,15 @@ class PretrainConfig:
             (min(self.w_camera, self.w_depth, self.w_seg) >= 0, "loss weights must be >= 0"),
             (self.grad_scales >= 1, f"grad_scales must be >= 1, got {self.grad_scales}"),
             (self.split in ("train",), f"pretraining reads the training split only, got split={self.split!r}"),
+            (self.augment.crop == 0 and self.augment.camera_dropout == 0,
+             "pretraining takes colour jitter only (augment.brightness / contrast / saturation): augment.crop and "
+             f"augment.camera_dropout would misalign the dense targets, got {self.augment}"),
         ]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
         self.heads.validate()
+        self.augment.validate()
 
     def model_config(self) -> DCAPConfig:
         return dcap.get_config(self.model_preset, **self.model)
@@ -140,6 +148,7 @@ class PretrainSpec:
     w_seg: float
     depth_alpha: float
     grad_scales: int
+    augment: AugmentConfig = AugmentConfig()
 
     @classmethod
     def of(cls, cfg: PretrainConfig) -> "PretrainSpec":
@@ -293,12 +302,24 @@ def create_state(spec: PretrainSpec, seed: int) -> PretrainState:
                          step=jnp.zeros((), jnp.int32), rng=run_key, spec=spec)
 
 
+def input_images(state: PretrainState, images: jax.Array) -> jax.Array:
+    """The network's input for a training step: ``images (N, S, H, W, 3)`` uint8 -> float in [0, 1],
+    colour-jittered per (frame, camera) when ``spec.augment`` is active. The key folds in the step,
+    so every step draws anew and a run stays reproducible from its seed."""
+    x = images.astype(jnp.float32) / 255.0
+    if not state.spec.augment.active:
+        return x
+    key = jax.random.fold_in(state.rng, state.step)
+    return colour_jitter(key, x[:, None], state.spec.augment)[:, 0]
+
+
 def pretrain_step(state: PretrainState, batch: dict) -> tuple[PretrainState, dict]:
     """One Adam update. ``batch``: images (N, S, H, W, 3) uint8, depth / seg (N, S, h', w'),
-    pose_enc (N, S, 7). Pure; meant for ``jax.jit(pretrain_step, donate_argnums=0)``."""
+    pose_enc (N, S, 7); only the images are augmented (:func:`input_images`), the targets are
+    the batch's. Pure; meant for ``jax.jit(pretrain_step, donate_argnums=0)``."""
     spec = state.spec
     net = GeometryNet(spec.model, spec.heads)
-    images = batch["images"].astype(jnp.float32) / 255.0
+    images = input_images(state, batch["images"])
 
     def loss_fn(params):
         return total_loss(net.apply(params, images), batch, spec)
