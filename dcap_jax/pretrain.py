@@ -16,6 +16,10 @@ segmentation head) the way VGGT is trained (facebookresearch/vggt, ``training/lo
 * segmentation (not in VGGT): cross-entropy over ``SEG_CLASSES``, sky, the tractor and the
   trailer's own body included.
 
+Augmentation: ``PretrainConfig.augment`` colour-jitters the input images only
+(:func:`dcap_jax.augment.colour_jitter`, one draw per frame and camera; off by default), the
+dense targets unchanged; crops and camera dropout are refused.
+
 Data: an export written with ``--dense`` (``samples/<scene>/dense.npz``, docs/dataset.md), the
 frames of its *training* split only (``PretrainConfig.split``; val and the held-out test towns are
 never read for training). All frames are decoded once into memory (the ``default`` preset's 1,152
@@ -332,11 +336,12 @@ def pretrain_step(state: PretrainState, batch: dict) -> tuple[PretrainState, dic
 
 
 def predict(params: Any, images: jax.Array, spec: PretrainSpec) -> dict:
-    """Head outputs in meters: ``T_front_cam (N, S, 4, 4)``, ``depth (N, S, h', w')``, ``seg`` ids."""
+    """Head outputs in meters: ``T_front_cam (N, S, 4, 4)``, ``depth (N, S, h', w')``, ``seg`` ids
+    and ``seg_conf (N, S, h', w')``, the softmax probability of the predicted class."""
     out = GeometryNet(spec.model, spec.heads).apply(params, images.astype(jnp.float32) / 255.0)
     enc = out["pose_enc"].at[..., :3].multiply(spec.pose_scale)
     return {"T_front_cam": geo.encoding_to_pose(enc), "depth": out["depth"] * spec.pose_scale,
-            "seg": jnp.argmax(out["seg_logits"], -1)}
+            "seg": jnp.argmax(out["seg_logits"], -1), "seg_conf": jax.nn.softmax(out["seg_logits"], -1).max(-1)}
 
 
 _step_jit = jax.jit(pretrain_step, donate_argnums=0)

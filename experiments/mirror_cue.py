@@ -22,7 +22,10 @@ the articulation. Per frame:
    arms measured on the training scenes (:func:`dcap_jax.baselines.hitch.front_rear_from_hitch`).
 
 Inputs at test time: the images and the ego motion (no GNSS), as dCAP's. The ridge strength is
-chosen on val. The images are read at the encoder's 64 x 112 through the pretraining loader.
+chosen on val. ``--weight-power P`` adds rows whose start fit weights each frame by the mirror
+views' mean softmax confidence to the power P (:func:`confidence_weight`), so that frames whose
+predicted mask is uncertain pull the start less. The images are read at the encoder's 64 x 112
+through the pretraining loader.
 
 ``--diagnose`` also prints what explains the result, none of it an input of the method: the same
 ridge on the export's *true* trailer masks, the mirror-view trailer IoU of the head, and a ridge
@@ -70,18 +73,23 @@ def fit_ridge(X: np.ndarray, y: np.ndarray, lam: float):
     return lambda Z: ((Z - mu) / sd) @ w + y.mean()
 
 
-def causal_start(beta_img: np.ndarray, kin: np.ndarray, scene: np.ndarray, frame: np.ndarray) -> np.ndarray:
+def causal_start(beta_img: np.ndarray, kin: np.ndarray, scene: np.ndarray, frame: np.ndarray,
+                 weight: np.ndarray | None = None) -> np.ndarray:
     """The articulation per frame: the kinematic prior with its start fitted by least squares to
-    ``beta_img`` over the clip's frames up to and including this one.
+    ``beta_img`` over the clip's frames up to and including this one, each frame weighted by
+    ``weight`` (all 1 when None).
 
     ``beta_img (N,)``, ``kin (N, 2)`` = (beta from a zero start, d beta / d beta_0), ``scene``,
-    ``frame (N,)`` -> ``(N,)`` rad."""
+    ``frame (N,)``, ``weight (N,)`` >= 0 -> ``(N,)`` rad."""
     k, s = kin[:, 0].astype(np.float64), kin[:, 1].astype(np.float64)
+    wt = np.ones_like(k) if weight is None else np.asarray(weight, np.float64)
+    if wt.shape != k.shape or np.any(wt < 0) or not np.all(np.isfinite(wt)):
+        raise ValueError(f"weight must be {k.shape} finite and >= 0, got shape {wt.shape}")
     out = np.empty_like(k)
     for sc in np.unique(scene):
         ii = np.flatnonzero(scene == sc)
         ii = ii[np.argsort(frame[ii])]
-        beta0 = np.cumsum(s[ii] * (beta_img[ii] - k[ii])) / (np.cumsum(s[ii] ** 2) + 1e-9)
+        beta0 = np.cumsum(wt[ii] * s[ii] * (beta_img[ii] - k[ii])) / (np.cumsum(wt[ii] * s[ii] ** 2) + 1e-9)
         out[ii] = k[ii] + s[ii] * beta0
     return out
 
@@ -135,8 +143,15 @@ def diagnose(state, root: str, split: str, lam: float) -> dict:
             "training-mean predictor MAE (rad)": float(np.abs(y[split] - y["train"].mean()).mean())}
 
 
-def run(pretrained: str, split: str, lams: tuple[float, ...]) -> dict:
-    """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs."""
+def confidence_weight(conf: np.ndarray, cams: tuple[int, ...], power: float) -> np.ndarray:
+    """Per-frame weight of the start fit: the mirror views' mean softmax confidence to ``power``
+    (0: every frame alike). ``conf (N, S, h, w)`` -> ``(N,)``."""
+    return conf[:, list(cams)].mean(axis=(1, 2, 3)).astype(np.float64) ** power
+
+
+def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[float, ...] = ()) -> dict:
+    """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs;
+    ``powers``: also the start fit weighted by :func:`confidence_weight` to each power."""
     state = pt.restore(pretrained)
     spec = state.spec
     with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
@@ -151,8 +166,10 @@ def run(pretrained: str, split: str, lams: tuple[float, ...]) -> dict:
     feats, rows = {}, {}
     for sp in ("train", split):
         frames = pt.load_frames(root, sp, spec.model.image_size, hw)
-        feats[sp] = profile(pt.predict_frames(state.params, spec, frames["images"])["seg"], cams, trailer)
+        pred = pt.predict_frames(state.params, spec, frames["images"])
+        feats[sp] = profile(pred["seg"], cams, trailer)
         rows[sp] = index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))
+    conf = pred["seg_conf"]
     truck = truck_inputs(root, index)
     r = rows[split]
     y, gt = index.articulation[r], index.T_front_rear[r]
@@ -164,8 +181,14 @@ def run(pretrained: str, split: str, lams: tuple[float, ...]) -> dict:
     for lam in lams:
         beta_img = fit_ridge(feats["train"], index.articulation[rows["train"]], lam)(feats[split])
         beta = causal_start(beta_img, truck["kin"][r], index.scene_index[r], index.frame_index[r])
-        for name, b in ((f"mirror-view trailer mask, per frame (ridge {lam:g})", beta_img),
-                        (f"mirror-view trailer mask + kinematic prior, causal start (ridge {lam:g})", beta)):
+        named = [(f"mirror-view trailer mask, per frame (ridge {lam:g})", beta_img),
+                 (f"mirror-view trailer mask + kinematic prior, causal start (ridge {lam:g})", beta)]
+        for pw in powers:
+            weighted = causal_start(beta_img, truck["kin"][r], index.scene_index[r], index.frame_index[r],
+                                    confidence_weight(conf, cams, pw))
+            named.append((f"mirror-view trailer mask + kinematic prior, causal start weighted by mask "
+                          f"confidence^{pw:g} (ridge {lam:g})", weighted))
+        for name, b in named:
             out["articulation_mae"][name] = float(np.abs(b - y).mean())
             out["rows"][name] = metrics.summarize(metrics.pose_errors(front_rear(b, truck["arms"][r]), gt))
     return out
@@ -176,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pretrained", required=True, help="pretraining run on a mirror-rig dense export")
     p.add_argument("--split", default="val", choices=("val", "test"))
     p.add_argument("--lam", default="1,10,100", help="comma-separated ridge strengths")
+    p.add_argument("--weight-power", default="", help="comma-separated powers of the mask confidence that "
+                   "weight the start fit (rows added; empty: none)")
     p.add_argument("--record", help="results file (docs/results.json) to write the table into")
     p.add_argument("--table-id", default=None)
     p.add_argument("--date", default=time.strftime("%Y-%m-%d", time.gmtime()))
@@ -183,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                    "a ridge probe on the camera tokens (first --lam for the masks)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    res = run(a.pretrained, a.split, tuple(float(v) for v in a.lam.split(",")))
+    powers = tuple(float(v) for v in a.weight_power.split(",") if v)
+    res = run(a.pretrained, a.split, tuple(float(v) for v in a.lam.split(",")), powers)
     print(f"split '{a.split}' of {res['data']} ({res['n']} frames)\n")
     print("| Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) | articulation MAE (rad) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
@@ -200,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.record:
         from experiments import results_doc
 
-        cmd = f"python -m experiments.mirror_cue --pretrained {a.pretrained} --split {a.split} --lam {a.lam}"
+        cmd = f"python -m experiments.mirror_cue --pretrained {a.pretrained} --split {a.split} --lam {a.lam}" + (
+            f" --weight-power {a.weight_power}" if powers else "")
         notes = ["Articulation MAE (rad): " + "; ".join(f"{k} {v:.4f}" for k, v in res["articulation_mae"].items())
                  + "."]
         table = results_doc.make_table(a.table_id or f"mirror_cue_{a.split}",

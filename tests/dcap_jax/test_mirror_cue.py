@@ -24,6 +24,26 @@ def test_causal_start_recovers_the_start_from_a_noise_free_cue_and_uses_no_futur
     assert abs(est[5] - truth[5]) > 0.1 and np.allclose(est[6:], truth[6:])
 
 
+def test_confidence_weighted_start_discounts_an_uncertain_frame():
+    rng = np.random.default_rng(1)
+    scene, frame = np.zeros(8, np.int64), np.arange(8)
+    kin = np.stack([rng.normal(0, 0.05, 8), np.linspace(1.0, 0.5, 8)], axis=1)
+    truth = kin[:, 0] + kin[:, 1] * 0.1
+    bad = truth.copy()
+    bad[0] += 0.5  # the clip's first frame is misread
+    conf = np.full((8, 3, 2, 2), 0.99)
+    conf[0, 1:] = 0.4  # ... and its mirror views (1, 2) are uncertain; view 0 is not read
+    w = mc.confidence_weight(conf, (1, 2), 8.0)
+    assert w.shape == (8,) and w[0] < 0.01 * w[1]
+    np.testing.assert_array_equal(mc.causal_start(bad, kin, scene, frame, np.ones(8)),
+                                  mc.causal_start(bad, kin, scene, frame))
+    plain = np.abs(mc.causal_start(bad, kin, scene, frame) - truth)[1:]
+    robust = np.abs(mc.causal_start(bad, kin, scene, frame, w) - truth)[1:]
+    assert robust.max() < 0.05 * plain.min()
+    with pytest.raises(ValueError, match="weight"):
+        mc.causal_start(bad, kin, scene, frame, -np.ones(8))
+
+
 def test_profile_reads_where_the_trailer_is_in_the_chosen_views():
     seg = np.zeros((2, 3, 4, 5), np.int64)
     seg[0, 2, :, :2] = 7  # frame 0: the trailer fills the two left columns of view 2

@@ -110,6 +110,42 @@ def test_pretraining_never_reads_val_or_test_for_training():
         dataclasses.replace(PCFG, split="val").validate()
 
 
+def test_colour_jitter_changes_the_input_images_only_and_old_configs_load_without_it():
+    jitter = pt.AugmentConfig(brightness=0.3, contrast=0.3, saturation=0.3)
+    spec_on = pt.PretrainSpec.of(dataclasses.replace(PCFG, augment=jitter))
+    spec_off = pt.PretrainSpec.of(PCFG)
+    rng = np.random.default_rng(0)
+    n, s, (h, w) = 2, 6, IMAGE
+    hw = output_size(PCFG.model_config(), PCFG.heads)
+    batch = {"images": jnp.asarray(rng.integers(0, 256, (n, s, h, w, 3), dtype=np.uint8)),
+             "depth": jnp.asarray(rng.uniform(1, 30, (n, s) + hw).astype(np.float32)),
+             "seg": jnp.asarray(rng.integers(0, 17, (n, s) + hw, dtype=np.int32)),
+             "pose_enc": jnp.asarray(np.tile([0, 0, 0, 1.0, 0, 0, 0], (n, s, 1)).astype(np.float32))}
+    plain = np.asarray(batch["images"]) / 255.0
+    on = jax.jit(pt.create_state, static_argnums=(0, 1))(spec_on, 0)
+    off = on.replace(spec=spec_off)
+    np.testing.assert_allclose(np.asarray(pt.input_images(off, batch["images"])), plain, atol=1e-6)
+    x = np.asarray(pt.input_images(on, batch["images"]))
+    assert x.shape == plain.shape and x.min() >= 0.0 and x.max() <= 1.0
+    # One draw per (frame, camera): every view changes, and differently.
+    change = np.abs(x - plain).mean(axis=(2, 3, 4))
+    assert change.min() > 1e-3 and np.unique(np.round(change, 6)).size == n * s
+    # A new step draws anew; the same step of the same seed draws the same.
+    np.testing.assert_array_equal(x, np.asarray(pt.input_images(on, batch["images"])))
+    assert not np.allclose(x, np.asarray(pt.input_images(on.replace(step=on.step + 1), batch["images"])))
+    # The loss is taken on the jittered images against the unchanged targets.
+    net = pt.GeometryNet(spec_on.model, spec_on.heads)
+    want = jax.jit(lambda p, im: pt.total_loss(net.apply(p, im), batch, spec_on)[1]["loss"])(on.params, x)
+    assert float(jax.jit(pt.pretrain_step)(on, batch)[1]["loss"]) == pytest.approx(float(want), rel=1e-4)
+    # Crops and camera dropout would move pixels under fixed dense targets: refused.
+    with pytest.raises(ValueError, match="colour jitter only"):
+        dataclasses.replace(PCFG, augment=pt.AugmentConfig(crop=0.1)).validate()
+    d = dataclasses.replace(PCFG, augment=jitter).to_dict()
+    assert pt.PretrainConfig.from_dict(d).augment == jitter
+    del d["augment"]  # a checkpoint written before the field existed
+    assert not pt.PretrainConfig.from_dict(d).augment.active
+
+
 def test_losses_follow_vggt():
     q = jnp.array([[[0.0, 0.0, 0.0, 0.1, 0.99, 0.0, 0.0]]])
     q = q.at[..., 3:].set(q[..., 3:] / jnp.linalg.norm(q[..., 3:]))
