@@ -27,7 +27,12 @@ encoder (without camera_bias, frozen: 0.261 / 0.025): no gain, so dCAP was not s
 (``pose_mirror_val_pretrained``). The camera tokens do not carry the articulation; the predicted
 trailer mask does: experiments/mirror_cue.py reaches 0.074 m / 0.006 rad on val but 0.938 / 0.069
 on the held-out towns, because the trailer segmentation degrades there (``mirror_cue_val``,
-``mirror_cue_test``, docs/results.md).
+``mirror_cue_test``, docs/results.md). With colour jitter on the input images (``--set
+augment.brightness=0.2 --set augment.contrast=0.2 --set augment.saturation=0.2``, run folder
+runs/pretrain_mirror_aug, pretraining 3.7 min), val is worse: 0.143 m / 0.012 rad, mirror-view
+trailer IoU 0.864 (``mirror_cue_aug_val``). On the held-out towns, scored once, it more than halves
+the error: 0.422 m / 0.030 rad, IoU 0.841 (``mirror_cue_aug_test``). The jitter is not this
+config's default, so its old run keeps its meaning.
 """
 
 import dataclasses
