@@ -21,8 +21,8 @@ count on the default preset's val split):
 Ego motion of this run (CTA and the prior): the export's ground-truth ego poses. The encoder is the
 VGGT-shaped stub with random weights, frozen, as in the paper. 6 epochs of 288 steps.
 
-Expected on the 2-core CPU (2026-12-16, fresh clone, venv built, nothing else running): 10 min
-34 s in all (4.6 min generating data/default with the rasterizer and 2 workers, 3.6 min training,
+Expected on the 2-core CPU (2026-12-16, fresh clone, venv built, nothing else running): 8 min
+18 s in all (4.0 min generating data/default with the rasterizer and 2 workers, 3.4 min training,
 the rest start-up and the two evaluations);
 then (static calibration per trailer type from the training scenes)
 
