@@ -1,6 +1,7 @@
-"""The default recipe at GPU scale (issue 14's GPU row): the ``base`` dCAP (a 192-wide, 6-block
-VGGT-shaped encoder, frozen, at the export's 224 x 128) with the hitch head, the kinematic prior and
-the default augmentation, twice the default's epochs, on the same ``default`` benchmark.
+"""The default recipe at GPU scale (issue 14's GPU row): the ``base`` dCAP (a 192-wide VGGT-shaped
+encoder of 2 per-image blocks and 4 frame/global pairs, frozen, at the export's 224 x 128) with the
+hitch head, the kinematic prior and the default augmentation, twice the default's epochs, on the
+same ``default`` benchmark.
 
 Run (one GPU; generates data/default first if it is missing, with one worker per CPU core):
     python -m experiments.train --config gpu_default
