@@ -42,6 +42,7 @@ import os
 import sys
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -49,6 +50,7 @@ from articulated_sim.types import SEG_CLASSES
 from dcap_jax import metrics
 from dcap_jax import pretrain as pt
 from dcap_jax.baselines import hitch
+from dcap_jax.models.encoder import Encoder
 from dcap_jax.models.geometry_heads import output_size
 from dcap_jax.stt4at import reader, rig
 from dcap_jax.truck_inputs import truck_inputs
@@ -103,10 +105,6 @@ def front_rear(beta: np.ndarray, arms: np.ndarray) -> np.ndarray:
 def token_probe(params, model_cfg, images: dict, y: dict, split: str, lam: float) -> float:
     """Val MAE (rad) of a ridge from the frozen encoder's camera tokens of every camera to the
     articulation, fitted on ``images["train"]``. ``images[sp] (N, S, H, W, 3)`` uint8, ``y[sp] (N,)``."""
-    import jax
-
-    from dcap_jax.models.encoder import Encoder
-
     enc = jax.jit(lambda p, x: Encoder(model_cfg).apply({"params": p}, x.astype(jnp.float32) / 255.0))
     tok = {sp: np.concatenate([np.asarray(enc(params, jnp.asarray(im[i : i + 16]))) for i in range(0, len(im), 16)])
            for sp, im in images.items()}
@@ -114,22 +112,15 @@ def token_probe(params, model_cfg, images: dict, y: dict, split: str, lam: float
     return float(np.abs(fit_ridge(flat["train"], y["train"], lam)(flat[split]) - y[split]).mean())
 
 
-def diagnose(state, root: str, split: str, lam: float) -> dict:
-    """The figures of ``--diagnose`` (module docstring) on ``split``."""
-    import jax
-
-    from dcap_jax.models.encoder import Encoder
-
+def diagnose(state, frames: dict, pred_seg: np.ndarray, y: dict, cams: tuple[int, ...], split: str,
+             lam: float) -> dict:
+    """The figures of ``--diagnose`` (module docstring) on ``split``, from what :func:`run` loaded:
+    ``frames[sp]`` (:func:`dcap_jax.pretrain.load_frames` of "train" and ``split``), the predicted
+    classes ``pred_seg (N, S, h, w)`` of ``split`` and the true articulation ``y[sp] (N,)``."""
     spec = state.spec
-    index = reader.load_frame_index(root, check=False)
-    splits = reader.read_splits(root)
-    cams = tuple(index.cameras.index(c) for c in MIRROR_CAMS)
     trailer = SEG_CLASSES.index("trailer")
-    frames = {sp: pt.load_frames(root, sp, spec.model.image_size, output_size(spec.model, spec.heads))
-              for sp in ("train", split)}
-    y = {sp: index.articulation[index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))] for sp in frames}
     true = {sp: profile(f["seg"], cams, trailer) for sp, f in frames.items()}
-    pred = pt.predict_frames(state.params, spec, frames[split]["images"])["seg"][:, list(cams)] == trailer
+    pred = pred_seg[:, list(cams)] == trailer
     gt = frames[split]["seg"][:, list(cams)] == trailer
     h, w = spec.model.image_size
     rand = Encoder(spec.model).init(jax.random.PRNGKey(0), jnp.zeros((1, spec.model.num_cams, h, w, 3)))["params"]
@@ -149,9 +140,11 @@ def confidence_weight(conf: np.ndarray, cams: tuple[int, ...], power: float) -> 
     return conf[:, list(cams)].mean(axis=(1, 2, 3)).astype(np.float64) ** power
 
 
-def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[float, ...] = ()) -> dict:
+def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[float, ...] = (),
+        diagnose_lam: float | None = None) -> dict:
     """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs;
-    ``powers``: also the start fit weighted by :func:`confidence_weight` to each power."""
+    ``powers``: also the start fit weighted by :func:`confidence_weight` to each power;
+    ``diagnose_lam``: also ``out["diagnostics"]`` (:func:`diagnose`, with that ridge strength)."""
     state = pt.restore(pretrained)
     spec = state.spec
     with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
@@ -163,12 +156,14 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
     splits = reader.read_splits(root)
     trailer = SEG_CLASSES.index("trailer")
     hw = output_size(spec.model, spec.heads)
-    feats, rows = {}, {}
+    feats, rows, kept = {}, {}, {}
     for sp in ("train", split):
         frames = pt.load_frames(root, sp, spec.model.image_size, hw)
         pred = pt.predict_frames(state.params, spec, frames["images"])
         feats[sp] = profile(pred["seg"], cams, trailer)
         rows[sp] = index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))
+        if diagnose_lam is not None:  # held only then: the training frames' images are large
+            kept[sp] = frames
     conf = pred["seg_conf"]
     truck = truck_inputs(root, index)
     r = rows[split]
@@ -191,6 +186,9 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
         for name, b in named:
             out["articulation_mae"][name] = float(np.abs(b - y).mean())
             out["rows"][name] = metrics.summarize(metrics.pose_errors(front_rear(b, truck["arms"][r]), gt))
+    if diagnose_lam is not None:
+        out["diagnostics"] = diagnose(state, kept, pred["seg"], {sp: index.articulation[rw] for sp, rw in rows.items()},
+                                      cams, split, diagnose_lam)
     return out
 
 
@@ -209,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     powers = tuple(float(v) for v in a.weight_power.split(",") if v)
-    res = run(a.pretrained, a.split, tuple(float(v) for v in a.lam.split(",")), powers)
+    lams = tuple(float(v) for v in a.lam.split(","))
+    res = run(a.pretrained, a.split, lams, powers, lams[0] if a.diagnose else None)
     print(f"split '{a.split}' of {res['data']} ({res['n']} frames)\n")
     print("| Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) | articulation MAE (rad) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
@@ -217,12 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         key = "kinematic prior from zero" if name.startswith("Hitch kinematics") else name
         print(f"| {name} | {s['dT']:.3f} | {s['dx']:.3f} | {s['dy']:.3f} | {s['dz']:.3f} | {s['rra_rad']:.3f} | "
               f"{res['articulation_mae'][key]:.4f} |")
-    if a.diagnose:
-        with open(os.path.join(a.pretrained, "pretrain_metrics.json")) as f:
-            root = json.load(f)["pretrain"]["data_root"]
-        lam = float(a.lam.split(",")[0])
-        for k, v in diagnose(pt.restore(a.pretrained), root, a.split, lam).items():
-            print(f"{k}: {v:.4f}")
+    for k, v in res.get("diagnostics", {}).items():
+        print(f"{k}: {v:.4f}")
     if a.record:
         from experiments import results_doc
 
