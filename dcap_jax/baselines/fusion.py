@@ -329,10 +329,10 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
         P = jnp.where(uv, Fk @ P @ Fk.T + Qk, P + hold_Q)
         acc, nis, ll = [], [], jnp.zeros((), x.dtype)
         for r, z, R, v, g in zip(residuals, zk, Rk, vk, gates):
-            x, P, a, d, lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=True)
+            x, P, a, d, *lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=with_loglik)
             acc.append(a)
             nis.append(d)
-            ll = ll + lk
+            ll = ll + sum(lk)
         return (x, P), (x, P, jnp.stack(acc), jnp.stack(nis), ll)
 
     _, (xs, Ps, acc, nis, ll) = jax.lax.scan(step, (x0, P0), (us, u_valid, Qs, tuple(zs), Rs, tuple(valids)))
