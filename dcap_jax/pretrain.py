@@ -182,7 +182,7 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
                 max_frames: int = 0, scenes: list[str] | None = None) -> dict[str, np.ndarray]:
     """Every frame of ``split`` (of its ``scenes`` only, when given) with its dense labels, in memory.
 
-    S is the export's rig (:func:`export_cameras`: 6 for the paper's, 8 for the mirror rig). Returns
+    S is the export's rig (``FrameIndex.cameras``: 6 for the paper's, 8 for the mirror rig). Returns
     ``images (N, S, H, W, 3)`` uint8 at ``image_size`` (bilinear, as :mod:`dcap_jax.data`),
     ``depth (N, S, h', w')`` float32 m (0: no surface) and ``seg (N, S, h', w')`` int32 sampled at
     the ``out_hw`` pixel centres, ``pose_enc (N, S, 7)`` each camera in CAM_FRONT's frame, and
@@ -351,11 +351,6 @@ _predict_jit = jax.jit(predict, static_argnames="spec")
 # --------------------------------------------------------------------------------------------
 # Metrics
 # --------------------------------------------------------------------------------------------
-
-
-def export_cameras(root: str) -> tuple[str, ...]:
-    """The camera names of the export at ``root`` in camera-axis order (its rig preset's)."""
-    return tuple(reader.load_frame_index(root, check=False).cameras)
 
 
 def rig_cameras(num_cams: int) -> tuple[str, ...]:

@@ -26,6 +26,7 @@ from articulated_sim.types import SEG_CLASSES
 from dcap_jax import pretrain as pt
 from dcap_jax.configs import override
 from dcap_jax.models.geometry_heads import output_size
+from dcap_jax.stt4at import reader
 from dcap_jax.stt4at.rig import CAMERA_NAMES
 from experiments import configs
 
@@ -125,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or os.path.join("runs", cfg.name)
     model_cfg = cfg.model_config()
     out_hw = output_size(model_cfg, cfg.heads)
-    cameras = pt.export_cameras(cfg.data_root)
+    cameras = tuple(reader.load_frame_index(cfg.data_root, check=False).cameras)
     frames = pt.load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
     val_frames = pt.load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
     log.info("loaded %d training and %d validation frames in %.0f s", len(frames["images"]),
