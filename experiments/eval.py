@@ -3,6 +3,7 @@
     make eval RUN=runs/default                 # latest checkpoint, the held-out-town test split
     python -m experiments.eval --run runs/default --step best --split val
     python -m experiments.eval --run runs/held_out_40ft --trailer-types 40ft   # only the 40 ft scenes
+    python -m experiments.eval --run runs/default --ensemble runs/default_s1,runs/default_s2 --split val
 
 Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
 for "Static Calibration" and the run's dCAP variant, then the same per maneuver, and writes
@@ -27,6 +28,7 @@ from dcap_jax import train as tr
 from dcap_jax.baselines import runner
 from dcap_jax.checkpoint import write_json_atomic
 from dcap_jax.models import dcap
+from dcap_jax.stt4at import geometry
 
 log = logging.getLogger("experiments.eval")
 
@@ -43,7 +45,8 @@ def variant_name(model_cfg) -> str:
 
 
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
-                 trailer_types: tuple[str, ...] = (), measured_geometry: bool = False) -> dict:
+                 trailer_types: tuple[str, ...] = (), measured_geometry: bool = False,
+                 ensemble: tuple[str, ...] = ()) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
     training selects on), on its scenes of ``trailer_types`` only when given.
@@ -53,6 +56,11 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     (:func:`runner.nearest_trailer_type`), unless ``measured_geometry``, which measures the lever
     arms of every type on the training split (a workshop measuring the new trailer once; its
     static calibration stays the nearest type's).
+
+    ``ensemble``: further run folders (other seeds of the same recipe) whose checkpoints at ``step``
+    predict the same frames; the ensemble's pose is the chordal mean of the members'
+    (:func:`dcap_jax.stt4at.geometry.mean_pose`), a row next to the run's own. Members must read
+    the same dataset at the same image size with the same truck inputs.
 
     Returns ``{"step", "split", "rows": {name: summary}, "by_maneuver": {name: {maneuver: summary}},
     "table", "maneuver_table"}``; also written to ``<run_dir>/eval_<split>_<step>.{json,md}``.
@@ -67,6 +75,21 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
                               trailer_types=tuple(trailer_types), known_types=() if measured_geometry else known)
     data.check_cameras(source.source, model_cfg, cfg.data.root)
     pred = tr.predict_source(params, model_cfg, source, mesh, max_batches)
+    members = [pred["T_pred"]]
+    for member in ensemble:
+        m_params, m_model, m_cfg, _ = ckpt.load_params(member, step)
+        for what, mine, theirs in (("dataset", cfg.data.root, m_cfg.data.root),
+                                   ("image size", model_cfg.image_size, m_model.image_size),
+                                   ("truck inputs", dcap.needs_arms(model_cfg), dcap.needs_arms(m_model)),
+                                   ("ego motion", cfg.data.ego_motion, m_cfg.data.ego_motion)):
+            if mine != theirs:
+                raise ValueError(f"ensemble member {member} differs from {run_dir} in its {what}: "
+                                 f"{theirs!r} against {mine!r}")
+        m_params = jax.device_put(m_params, NamedSharding(mesh, PartitionSpec()))
+        m_pred = tr.predict_source(m_params, m_model, source, mesh, max_batches)
+        if not np.array_equal(m_pred["T_gt"], pred["T_gt"]):
+            raise RuntimeError(f"ensemble member {member} was evaluated on other frames than {run_dir}")
+        members.append(m_pred["T_pred"])
     # Static calibration is single-shot per trailer type (a workshop calibrates each trailer once), as
     # in experiments.pose_table, so both tables hold the same static row.
     T_static = runner.static_per_trailer_type(runner.load_split(cfg.data.root, cfg.data.train_split), known)
@@ -79,6 +102,9 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "Static Calibration": metrics.pose_errors(T_static_frames, pred["T_gt"]),
         variant_name(model_cfg): metrics.pose_errors(pred["T_pred"], pred["T_gt"]),
     }
+    if ensemble:
+        T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
+        errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])
     summaries = {name: metrics.summarize(e, groups=names) for name, e in errors.items()}
     rows = {name: {k: v for k, v in s.items() if k != "groups"} for name, s in summaries.items()}
     by_maneuver = {name: s["groups"] for name, s in summaries.items()}
@@ -89,13 +115,15 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "split": split,
         "trailer_types": list(trailer_types),
         "measured_geometry": measured_geometry,
+        "ensemble": [str(run_dir), *map(str, ensemble)] if ensemble else [],
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
         "by_maneuver": by_maneuver,
         "table": metrics.format_pose_table(rows),
         "maneuver_table": metrics.format_pose_table(maneuver_rows),
     }
-    tag = "".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
+    tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
+           + (f"_ens{len(members)}" if ensemble else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
     tmp = out.with_name(f".{out.name}.md.tmp")
@@ -115,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--measured-geometry", action="store_true",
                         help="lever arms of every trailer type measured on the training split, also of types "
                              "the run did not train on (default: the nearest trained type's)")
+    parser.add_argument("--ensemble", default="",
+                        help="comma-separated further run folders (other seeds): adds their mean pose as a row")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -124,7 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     if step not in ("latest", "best") and not isinstance(step, int):
         parser.error(f"--step must be 'latest', 'best' or a number, got {args.step!r}")
     types = tuple(t for t in args.trailer_types.split(",") if t)
-    result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry)
+    members = tuple(r for r in args.ensemble.split(",") if r)
+    for member in members:
+        if not os.path.isdir(member):
+            parser.error(f"ensemble run folder {member} does not exist")
+    result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])

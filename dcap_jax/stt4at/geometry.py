@@ -184,6 +184,21 @@ def se3_inverse(T: jax.Array) -> jax.Array:
     return se3(Rt, -jnp.einsum("...ij,...j->...i", Rt, t))
 
 
+def mean_pose(T: jax.Array, axis: int = 0) -> jax.Array:
+    """Chordal mean of rigid transforms ``(..., 4, 4)`` along ``axis``: the mean translation and the
+    rotation nearest (Frobenius) to the mean rotation matrix, its SVD projection onto SO(3). For
+    rotations within a few degrees of each other it agrees with the geodesic (Karcher) mean to
+    second order, without iterating."""
+    T = jnp.asarray(T)
+    axis = axis % (T.ndim - 2)
+    t = jnp.mean(T[..., :3, 3], axis=axis)
+    U, _, Vt = jnp.linalg.svd(jnp.mean(T[..., :3, :3], axis=axis))
+    # det(U Vt) = -1 would be a reflection: flip the last singular direction instead.
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    U = U.at[..., :, 2].multiply(d[..., None])
+    return se3(U @ Vt, t)
+
+
 def relative(T_w_a: jax.Array, T_w_b: jax.Array) -> jax.Array:
     """``T_a_b = inv(T_w_a) @ T_w_b``: frame b expressed in frame a."""
     return se3_inverse(T_w_a) @ T_w_b

@@ -254,3 +254,20 @@ def test_quat_normalize_and_matrix_round_trip_property(v):
     assert float(q[0]) >= 0 and abs(float(jnp.linalg.norm(q)) - 1) < 1e-5
     back = mat_to_quat(quat_to_mat(q))
     assert same_quat(back, q, atol=1e-4)[0]
+
+
+def test_mean_pose_matches_scipy_rotation_mean_and_averages_translations():
+    rng = np.random.default_rng(3)
+    base = Rotation.from_rotvec([0.2, -0.4, 1.1])
+    spread = Rotation.from_rotvec(rng.normal(scale=0.05, size=(7, 3))) * base
+    t = rng.normal(size=(7, 3))
+    T = np.asarray(g.se3(jnp.asarray(spread.as_matrix(), jnp.float32), jnp.asarray(t, jnp.float32)))
+    M = np.asarray(g.mean_pose(T))
+    # scipy's mean is the quaternion-chordal one; both agree closely for rotations this close.
+    np.testing.assert_allclose(M[:3, :3], spread.mean().as_matrix(), atol=2e-4)
+    np.testing.assert_allclose(M[:3, 3], t.mean(0), atol=1e-5)
+    assert np.asarray(g.is_rigid(jnp.asarray(M)))
+    # Symmetric about one axis, the mean is exact; the axis may be a batch axis other than the first.
+    pair = Rotation.from_rotvec([[0, 0, 0.3], [0, 0, -0.3]]) * base
+    Tp = np.asarray(g.se3(jnp.asarray(pair.as_matrix(), jnp.float32), jnp.zeros((2, 3))))
+    np.testing.assert_allclose(np.asarray(g.mean_pose(Tp[None], axis=1))[0, :3, :3], base.as_matrix(), atol=1e-5)

@@ -284,7 +284,7 @@ def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_p
     np.testing.assert_array_equal(batch["kin"][first], np.tile([0.0, 1.0], (int(first.sum()), 1)))
     cfg = configs.TrainConfig(
         name="hitch", model={**CFG.model, "pose_head": "hitch", "kinematic_prior": True},
-        optim=CFG.optim, batch_size=4, num_epochs=1, log_every=1,
+        data=configs.DataConfig(root=export_root), optim=CFG.optim, batch_size=4, num_epochs=1, log_every=1,
         augment=configs.AugmentConfig(brightness=0.1, crop=0.1, camera_dropout=0.2),
     )
     val = data.GrainSource(export_root, "val", 4, IMAGE, train=False, truck=True)
@@ -295,3 +295,13 @@ def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_p
     sample = val.source[0]
     T = calib.step(sample["images"][-1].astype(np.float32) / 255.0, sample["ego_motion"][-1])
     assert T.shape == (4, 4) and np.all(np.isfinite(T))
+
+    # experiments.eval scores the run; an ensemble of the run with itself is the run's own pose.
+    from experiments.eval import evaluate_run
+
+    report = evaluate_run(str(result.run_dir), "latest", "val", ensemble=(str(result.run_dir),))
+    (own, own_row), (mean, mean_row) = [(n, r) for n, r in report["rows"].items() if n != "Static Calibration"]
+    assert mean == f"{own}, mean of 2 runs" and report["ensemble"] == [str(result.run_dir)] * 2
+    assert own_row["n"] == mean_row["n"] == report["num_frames"] > 0
+    for key in ("dT", "rra_rad"):
+        np.testing.assert_allclose(mean_row[key], own_row[key], atol=1e-4)
