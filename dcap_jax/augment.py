@@ -125,3 +125,20 @@ def augment_batch(key: jax.Array, images: jax.Array, camera_mask: jax.Array | No
     if cfg.camera_dropout:
         images, camera_mask = camera_dropout(k_drop, images, camera_mask, cfg)
     return images, camera_mask, intrinsics
+
+
+def class_recolour(key: jax.Array, images: jax.Array, seg: jax.Array, strength: float, num_classes: int) -> jax.Array:
+    """Every class of every image tinted by its own random RGB gain, uniform in ``[1 - strength,
+    1 + strength]`` per channel: ``images (N, S, H, W, 3)`` in [0, 1], ``seg (N, S, H, W)`` class
+    ids -> same shape, clipped to [0, 1].
+
+    For pretraining on simulator labels only (it needs each pixel's class): a town's palette, and
+    the trailer's paint, then say nothing about the class, so a segmenter has to read shape,
+    texture and where a surface sits, which carry over to towns it has never seen. Shading and
+    texture within a class are kept (one gain per class and image).
+    """
+    n, s = images.shape[:2]
+    gains = jax.random.uniform(key, (n, s, num_classes, 3), minval=1 - strength, maxval=1 + strength)
+    per_pixel = jax.vmap(jax.vmap(lambda g, c: g[c]))(gains, seg)
+    return jnp.clip(images * per_pixel, 0.0, 1.0)
+

@@ -18,7 +18,10 @@ segmentation head) the way VGGT is trained (facebookresearch/vggt, ``training/lo
 
 Augmentation: ``PretrainConfig.augment`` colour-jitters the input images only
 (:func:`dcap_jax.augment.colour_jitter`, one draw per frame and camera; off by default), the
-dense targets unchanged; crops and camera dropout are refused.
+dense targets unchanged; crops and camera dropout are refused. ``PretrainConfig.recolour`` first
+tints each class of each image by its own random gain (:func:`dcap_jax.augment.class_recolour`,
+from the training frames' own labels at image resolution), so that no class can be told by its
+colour alone.
 
 Data: an export written with ``--dense`` (``samples/<scene>/dense.npz``, docs/dataset.md), the
 frames of its *training* split only (``PretrainConfig.split``; val and the held-out test towns are
@@ -53,7 +56,7 @@ from flax import struct
 from PIL import Image
 
 from dcap_jax import losses
-from dcap_jax.augment import AugmentConfig, colour_jitter
+from dcap_jax.augment import AugmentConfig, class_recolour, colour_jitter
 from dcap_jax.checkpoint import RunCheckpointer, write_json_atomic
 from dcap_jax.configs import _dataclass_from_dict
 from dcap_jax.models import dcap
@@ -105,6 +108,8 @@ class PretrainConfig:
     # Colour jitter of the input images only (brightness / contrast / saturation; off by default);
     # crops and camera dropout are refused, they would move or blank pixels under unchanged dense targets.
     augment: AugmentConfig = AugmentConfig()
+    # Per-class random RGB gain in [1 - r, 1 + r] before the jitter (0: off); reads the labels.
+    recolour: float = 0.0
 
     def validate(self) -> None:
         checks = [
@@ -114,6 +119,7 @@ class PretrainConfig:
             (self.pose_scale > 0, f"pose_scale must be > 0, got {self.pose_scale}"),
             (min(self.w_camera, self.w_depth, self.w_seg) >= 0, "loss weights must be >= 0"),
             (self.grad_scales >= 1, f"grad_scales must be >= 1, got {self.grad_scales}"),
+            (0.0 <= self.recolour < 1.0, f"recolour must be in [0, 1), got {self.recolour}"),
             (self.split in ("train",), f"pretraining reads the training split only, got split={self.split!r}"),
             (self.augment.crop == 0 and self.augment.camera_dropout == 0,
              "pretraining takes colour jitter only (augment.brightness / contrast / saturation): augment.crop and "
@@ -153,6 +159,7 @@ class PretrainSpec:
     depth_alpha: float
     grad_scales: int
     augment: AugmentConfig = AugmentConfig()
+    recolour: float = 0.0
 
     @classmethod
     def of(cls, cfg: PretrainConfig) -> "PretrainSpec":
@@ -179,14 +186,15 @@ def _centre_rows(n_in: int, n_out: int) -> np.ndarray:
 
 
 def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tuple[int, int],
-                max_frames: int = 0, scenes: list[str] | None = None) -> dict[str, np.ndarray]:
+                max_frames: int = 0, scenes: list[str] | None = None, image_seg: bool = False) -> dict[str, np.ndarray]:
     """Every frame of ``split`` (of its ``scenes`` only, when given) with its dense labels, in memory.
 
     S is the export's rig (``FrameIndex.cameras``: 6 for the paper's, 8 for the mirror rig). Returns
     ``images (N, S, H, W, 3)`` uint8 at ``image_size`` (bilinear, as :mod:`dcap_jax.data`),
     ``depth (N, S, h', w')`` float32 m (0: no surface) and ``seg (N, S, h', w')`` int32 sampled at
     the ``out_hw`` pixel centres, ``pose_enc (N, S, 7)`` each camera in CAM_FRONT's frame, and
-    ``T_front_cam (N, S, 4, 4)``.
+    ``T_front_cam (N, S, 4, 4)``; with ``image_seg`` also ``seg_image (N, S, H, W)`` uint8, the
+    classes at the image's own pixel centres (what :func:`dcap_jax.augment.class_recolour` reads).
     """
     if not os.path.isdir(root):
         raise FileNotFoundError(f"dataset root {root} does not exist (generate it: python -m articulated_sim.dataset "
@@ -211,6 +219,7 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
     images = np.empty((rows.size, s, H, W, 3), np.uint8)
     depth = np.empty((rows.size, s, h, w), np.float32)
     seg = np.empty((rows.size, s, h, w), np.int32)
+    seg_image = np.empty((rows.size, s, H, W), np.uint8) if image_seg else None
     dense_of: dict[int, Any] = {}
     for k, g in enumerate(rows):
         si = int(index.scene_index[g])
@@ -222,9 +231,13 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
             with np.load(path) as z:
                 d0, s0 = z["depth"], z["seg"]
             rr, cc = _centre_rows(d0.shape[2], h), _centre_rows(d0.shape[3], w)
-            dense_of = {si: (d0[:, :, rr][:, :, :, cc].astype(np.float32), s0[:, :, rr][:, :, :, cc].astype(np.int32))}
+            dense_of = {si: (d0[:, :, rr][:, :, :, cc].astype(np.float32), s0[:, :, rr][:, :, :, cc].astype(np.int32),
+                             s0[:, :, _centre_rows(s0.shape[2], H)][:, :, :, _centre_rows(s0.shape[3], W)]
+                             if image_seg else None)}
         f = int(index.frame_index[g])
         depth[k], seg[k] = dense_of[si][0][f], dense_of[si][1][f]
+        if image_seg:
+            seg_image[k] = dense_of[si][2][f]
 
     def decode(kc: tuple[int, int]) -> None:
         k, c = kc
@@ -238,8 +251,11 @@ def load_frames(root: str, split: str, image_size: tuple[int, int], out_hw: tupl
     T_tc = index.T_tractor_cam[rows]
     with jax.enable_x64(True):
         T_front_cam = np.asarray(geo.relative(jnp.asarray(T_tc[:, :1]), jnp.asarray(T_tc)))
-    return {"images": images, "depth": depth, "seg": seg, "T_front_cam": T_front_cam,
-            "pose_enc": np.asarray(geo.pose_to_encoding(jnp.asarray(T_front_cam, jnp.float32)))}
+    out = {"images": images, "depth": depth, "seg": seg, "T_front_cam": T_front_cam,
+           "pose_enc": np.asarray(geo.pose_to_encoding(jnp.asarray(T_front_cam, jnp.float32)))}
+    if image_seg:
+        out["seg_image"] = seg_image
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -306,15 +322,23 @@ def create_state(spec: PretrainSpec, seed: int) -> PretrainState:
                          step=jnp.zeros((), jnp.int32), rng=run_key, spec=spec)
 
 
-def input_images(state: PretrainState, images: jax.Array) -> jax.Array:
+def input_images(state: PretrainState, images: jax.Array, seg_image: jax.Array | None = None) -> jax.Array:
     """The network's input for a training step: ``images (N, S, H, W, 3)`` uint8 -> float in [0, 1],
-    colour-jittered per (frame, camera) when ``spec.augment`` is active. The key folds in the step,
-    so every step draws anew and a run stays reproducible from its seed."""
+    recoloured per class (``spec.recolour``; needs ``seg_image (N, S, H, W)``) and colour-jittered
+    per (frame, camera) when ``spec.augment`` is active. The key folds in the step, so every step
+    draws anew and a run stays reproducible from its seed."""
     x = images.astype(jnp.float32) / 255.0
-    if not state.spec.augment.active:
-        return x
+    spec = state.spec
     key = jax.random.fold_in(state.rng, state.step)
-    return colour_jitter(key, x[:, None], state.spec.augment)[:, 0]
+    if spec.recolour > 0:
+        if seg_image is None:
+            raise ValueError("recolour > 0 needs the batch's seg_image (load_frames(..., image_seg=True))")
+        # A key of its own, so that the jitter of a run without recolouring draws what it always did.
+        key, key_recolour = jax.random.split(key)
+        x = class_recolour(key_recolour, x, seg_image.astype(jnp.int32), spec.recolour, spec.heads.num_classes)
+    if not spec.augment.active:
+        return x
+    return colour_jitter(key, x[:, None], spec.augment)[:, 0]
 
 
 def pretrain_step(state: PretrainState, batch: dict) -> tuple[PretrainState, dict]:
@@ -323,7 +347,7 @@ def pretrain_step(state: PretrainState, batch: dict) -> tuple[PretrainState, dic
     the batch's. Pure; meant for ``jax.jit(pretrain_step, donate_argnums=0)``."""
     spec = state.spec
     net = GeometryNet(spec.model, spec.heads)
-    images = input_images(state, batch["images"])
+    images = input_images(state, batch["images"], batch.get("seg_image"))
 
     def loss_fn(params):
         return total_loss(net.apply(params, images), batch, spec)
@@ -431,7 +455,9 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
     model_cfg = cfg.model_config()
     out_hw = output_size(model_cfg, cfg.heads)
     if frames is None:
-        frames = load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
+        frames = load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw, image_seg=cfg.recolour > 0)
+    if cfg.recolour > 0 and "seg_image" not in frames:
+        raise ValueError("recolour > 0 needs the training frames' seg_image (load_frames(..., image_seg=True))")
     if val_frames is None:
         val_frames = load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
     s = frames["images"].shape[1]
@@ -453,7 +479,8 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
     t0, history = time.perf_counter(), []
     for step in range(cfg.num_steps):
         idx = np.random.default_rng([cfg.seed, step]).choice(n, cfg.batch_size, replace=False)
-        batch = {k: jnp.asarray(frames[k][idx]) for k in ("images", "depth", "seg", "pose_enc")}
+        keys = ("images", "depth", "seg", "pose_enc") + (("seg_image",) if cfg.recolour > 0 else ())
+        batch = {k: jnp.asarray(frames[k][idx]) for k in keys}
         state, logs = _step_jit(state, batch)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.num_steps:
             logs = {k: float(v) for k, v in jax.device_get(logs).items()}

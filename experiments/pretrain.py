@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     model_cfg = cfg.model_config()
     out_hw = output_size(model_cfg, cfg.heads)
     cameras = tuple(reader.load_frame_index(cfg.data_root, check=False).cameras)
-    frames = pt.load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw)
+    frames = pt.load_frames(cfg.data_root, cfg.split, model_cfg.image_size, out_hw, image_seg=cfg.recolour > 0)
     val_frames = pt.load_frames(cfg.data_root, cfg.val_split, model_cfg.image_size, out_hw, cfg.max_val_frames)
     log.info("loaded %d training and %d validation frames in %.0f s", len(frames["images"]),
              len(val_frames["images"]), time.perf_counter() - t0)

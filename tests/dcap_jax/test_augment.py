@@ -62,3 +62,23 @@ def test_crop_moves_a_pixel_where_the_new_intrinsics_project_it():
 def test_bad_strength_is_refused():
     with pytest.raises(ValueError, match="augment.crop"):
         augment.AugmentConfig(crop=1.5).validate()
+
+
+def test_class_recolour_tints_each_class_of_each_image_by_one_gain():
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.uniform(0.2, 0.6, (2, 3, 8, 10, 3)), jnp.float32)
+    seg = jnp.asarray(rng.integers(0, 4, (2, 3, 8, 10)), jnp.int32)
+    out = np.asarray(augment.class_recolour(jax.random.key(1), images, seg, 0.5, num_classes=4))
+    ratio = out / np.asarray(images)  # no clipping: 0.6 * 1.5 < 1
+    for n in range(2):
+        for s in range(3):
+            gains = []
+            for c in range(4):
+                r = ratio[n, s][np.asarray(seg[n, s]) == c]
+                np.testing.assert_allclose(r, np.broadcast_to(r[0], r.shape), rtol=1e-5)  # one gain per class
+                assert np.all((r >= 0.5 - 1e-6) & (r <= 1.5 + 1e-6))
+                gains.append(r[0])
+            assert len({tuple(np.round(g, 4)) for g in gains}) == 4  # classes differ
+    # another image, same class: another gain
+    assert not np.allclose(ratio[0, 0][np.asarray(seg[0, 0]) == 1][0], ratio[0, 1][np.asarray(seg[0, 1]) == 1][0])
+    np.testing.assert_allclose(augment.class_recolour(jax.random.key(1), images, seg, 0.0, 4), images)

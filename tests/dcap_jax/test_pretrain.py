@@ -60,6 +60,10 @@ def test_load_frames_reads_the_split_and_poses_in_cam_front(dense_export):
     src = data.make_source(dense_export, "train", IMAGE)
     np.testing.assert_allclose(frames["T_front_cam"][:, 3], np.stack([src[i]["T_front_rear"][-1]
                                                                       for i in range(n_train)]), atol=1e-4)
+    # The classes at the image's own resolution (what recolouring reads): same frames, finer grid.
+    fine = pt.load_frames(dense_export, "train", cfg.image_size, hw, image_seg=True)["seg_image"]
+    assert fine.shape == (n_train, 6) + IMAGE and fine.dtype == np.uint8
+    assert np.all(fine[:, :, 0] == 0) and set(np.unique(frames["seg"])) <= set(np.unique(fine))
 
 
 def test_pretraining_takes_the_mirror_rig_and_refuses_a_camera_count_mismatch(dense_export, tmp_path):
@@ -137,6 +141,21 @@ def test_colour_jitter_changes_the_input_images_only_and_old_configs_load_withou
     net = pt.GeometryNet(spec_on.model, spec_on.heads)
     want = jax.jit(lambda p, im: pt.total_loss(net.apply(p, im), batch, spec_on)[1]["loss"])(on.params, x)
     assert float(jax.jit(pt.pretrain_step)(on, batch)[1]["loss"]) == pytest.approx(float(want), rel=1e-4)
+    # Recolouring tints each class of each view by one gain; it needs the classes at image resolution.
+    recol = on.replace(spec=dataclasses.replace(spec_off, recolour=0.5))
+    with pytest.raises(ValueError, match="seg_image"):
+        pt.input_images(recol, batch["images"])
+    seg_image = np.repeat(np.arange(h)[:, None] * 3 // h, w, 1)[None, None].repeat(n, 0).repeat(s, 1)
+    ratio = np.asarray(pt.input_images(recol, batch["images"], jnp.asarray(seg_image))) / np.maximum(plain, 1e-6)
+    lit = (plain > 0.1) & (plain < 0.6)  # away from 0 and from clipping
+    gains = []
+    for c in range(3):
+        g = ratio[0, 0, :, :, 0][(seg_image[0, 0] == c) & lit[0, 0, :, :, 0]]
+        np.testing.assert_allclose(g, g[0], rtol=1e-4)
+        gains.append(g[0])
+    assert np.unique(np.round(gains, 4)).size == 3
+    with pytest.raises(ValueError, match="recolour"):
+        dataclasses.replace(PCFG, recolour=1.0).validate()
     # Crops and camera dropout would move pixels under fixed dense targets: refused.
     with pytest.raises(ValueError, match="colour jitter only"):
         dataclasses.replace(PCFG, augment=pt.AugmentConfig(crop=0.1)).validate()
