@@ -82,6 +82,30 @@ def summarize(errors: dict[str, np.ndarray], groups: Sequence | np.ndarray | Non
     return out
 
 
+CLIP_TIME_EDGES = (0, 1, 3, 6, 12)
+"""Frame indices where the buckets of :func:`clip_time_groups` start (10 Hz: 0, 0.1, 0.3, 0.6, 1.2 s)."""
+
+
+def clip_time_groups(frame_index, edges: Sequence[int] = CLIP_TIME_EDGES) -> np.ndarray:
+    """A label per frame for its time since the clip's first frame, ``frame_index (N,)`` ->
+    ``(N,)`` str: ``"frame 0"``, ``"frames 1-2"``, ..., ``"frames 12+"`` for the default edges.
+
+    Why: an online calibrator starts every clip cold (no history, the kinematic prior from zero),
+    and in clips of a few seconds the first frames can weigh more than everything after them.
+    """
+    edges = list(edges)
+    return np.asarray(clip_time_labels(edges))[np.searchsorted(edges, np.asarray(frame_index), side="right") - 1]
+
+
+def clip_time_labels(edges: Sequence[int] = CLIP_TIME_EDGES) -> list[str]:
+    """The bucket labels of :func:`clip_time_groups`, earliest first."""
+    edges = list(edges)
+    if not edges or edges[0] != 0 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"edges must start at 0 and increase, got {edges}")
+    names = [f"frame {a}" if b - a == 1 else f"frames {a}-{b - 1}" for a, b in zip(edges, edges[1:])]
+    return names + [f"frames {edges[-1]}+"]
+
+
 def format_pose_table(rows: dict[str, dict], digits: int = 3, rra_unit: str = "rad", axes_note: bool = True) -> str:
     """Markdown table in the paper's column order (ΔT, Δx, Δy, Δz, RRA) from ``{name: summary}``,
     followed (``axes_note``) by :data:`AXES_NOTE`, which says which axis is lateral, vertical and

@@ -4,15 +4,18 @@
     python -m experiments.eval --run runs/default --step best --split val
     python -m experiments.eval --run runs/held_out_40ft --trailer-types 40ft   # only the 40 ft scenes
     python -m experiments.eval --run runs/default --ensemble runs/default_s1,runs/default_s2 --split val
+    python -m experiments.eval --run runs/default --cold-start prior --split val  # first frames: the prior
 
 Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
-for "Static Calibration" and the run's dCAP variant, then the same per maneuver, and writes
+for "Static Calibration" and the run's dCAP variant, then the same per maneuver and by time since
+the clip's first frame (:func:`dcap_jax.metrics.clip_time_groups`), and writes
 ``<run>/eval_<split>_<step>.json`` and ``.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
@@ -40,13 +43,14 @@ def variant_name(model_cfg) -> str:
     cta = "w/" if model_cfg.use_cta else "w/o"
     extras = [name for on, name in ((model_cfg.pose_head == "hitch", "hitch head"),
                                     (model_cfg.kinematic_prior, "kinematic prior"),
-                                    (not model_cfg.use_images, "no images")) if on]
+                                    (not model_cfg.use_images, "no images"),
+                                    (model_cfg.cold_start == "prior", "cold start from the prior")) if on]
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
 
 
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
                  trailer_types: tuple[str, ...] = (), measured_geometry: bool = False,
-                 ensemble: tuple[str, ...] = ()) -> dict:
+                 ensemble: tuple[str, ...] = (), cold_start: str | None = None) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
     training selects on), on its scenes of ``trailer_types`` only when given.
@@ -62,10 +66,17 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     (:func:`dcap_jax.stt4at.geometry.mean_pose`), a row next to the run's own. Members must read
     the same dataset at the same image size with the same truck inputs.
 
+    ``cold_start`` (``"network"`` / ``"prior"``): score the checkpoints with this
+    ``DCAPConfig.cold_start`` instead of the one they were trained with (an inference-time rule:
+    the parameters are the same).
+
     Returns ``{"step", "split", "rows": {name: summary}, "by_maneuver": {name: {maneuver: summary}},
     "table", "maneuver_table"}``; also written to ``<run_dir>/eval_<split>_<step>.{json,md}``.
     """
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
+    with_rule = (lambda m: m) if cold_start is None else (lambda m: dataclasses.replace(m, cold_start=cold_start))
+    model_cfg = with_rule(model_cfg)
+    model_cfg.validate()
     split = split or "test"
     mesh = tr.make_mesh()
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
@@ -78,6 +89,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     members = [pred["T_pred"]]
     for member in ensemble:
         m_params, m_model, m_cfg, _ = ckpt.load_params(member, step)
+        m_model = with_rule(m_model)
         for what, mine, theirs in (("dataset", cfg.data.root, m_cfg.data.root),
                                    ("image size", model_cfg.image_size, m_model.image_size),
                                    ("truck inputs", dcap.needs_arms(model_cfg), dcap.needs_arms(m_model)),
@@ -106,6 +118,11 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])
     summaries = {name: metrics.summarize(e, groups=names) for name, e in errors.items()}
+    clip_time = metrics.clip_time_groups(pred["frame_index"])
+    by_clip_time = {}
+    for name, e in errors.items():
+        groups = metrics.summarize(e, groups=clip_time)["groups"]
+        by_clip_time[name] = {t: groups[t] for t in metrics.clip_time_labels() if t in groups}
     rows = {name: {k: v for k, v in s.items() if k != "groups"} for name, s in summaries.items()}
     by_maneuver = {name: s["groups"] for name, s in summaries.items()}
     maneuver_rows = {f"{name} / {m}": s for name, groups in by_maneuver.items() for m, s in groups.items()}
@@ -116,18 +133,22 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "trailer_types": list(trailer_types),
         "measured_geometry": measured_geometry,
         "ensemble": [str(run_dir), *map(str, ensemble)] if ensemble else [],
+        "cold_start": model_cfg.cold_start,
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
         "by_maneuver": by_maneuver,
+        "by_clip_time": by_clip_time,
         "table": metrics.format_pose_table(rows),
         "maneuver_table": metrics.format_pose_table(maneuver_rows),
+        "clip_time_table": metrics.format_pose_table(
+            {f"{name} / {t}": s for name, groups in by_clip_time.items() for t, s in groups.items()}),
     }
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
-           + (f"_ens{len(members)}" if ensemble else ""))
+           + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
     tmp = out.with_name(f".{out.name}.md.tmp")
-    tmp.write_text(result["table"] + "\n\n" + result["maneuver_table"] + "\n")
+    tmp.write_text("\n\n".join((result["table"], result["maneuver_table"], result["clip_time_table"])) + "\n")
     os.replace(tmp, out.with_suffix(".md"))
     return result
 
@@ -145,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
                              "the run did not train on (default: the nearest trained type's)")
     parser.add_argument("--ensemble", default="",
                         help="comma-separated further run folders (other seeds): adds their mean pose as a row")
+    parser.add_argument("--cold-start", choices=("network", "prior"), default=None,
+                        help="score with this cold-start rule instead of the run's (model.cold_start)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -158,12 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     for member in members:
         if not os.path.isdir(member):
             parser.error(f"ensemble run folder {member} does not exist")
-    result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members)
+    result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members,
+                          args.cold_start)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])
     print()
     print(result["maneuver_table"])
+    print("\nBy time since the clip's first frame (10 Hz; frame 0 has no history):\n")
+    print(result["clip_time_table"])
     return 0
 
 

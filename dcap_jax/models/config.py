@@ -72,6 +72,11 @@ class DCAPConfig:
     # error gradient-stopped, so the pose trains on the L1 terms alone, exactly as without the head
     # (the scales are a read-out). True: the NLL's gradient also shapes the pose network.
     uncertainty_joint: bool = False
+    # "network": every frame's pose is the network's. "prior": a frame without history (a clip's
+    # first: CTA has nothing to compare, and the kinematic prior starts from zero articulation) gets
+    # the prior pose, the truck straight through the workshop lever arms, as a calibrator that
+    # starts from the workshop calibration would; frames with history are the network's.
+    cold_start: str = "network"
 
     @property
     def token_dim(self) -> int:
@@ -104,6 +109,12 @@ class DCAPConfig:
             raise ValueError(f"pose_head must be 'free' or 'hitch', got {self.pose_head!r}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if self.cold_start not in ("network", "prior"):
+            raise ValueError(f"cold_start must be 'network' or 'prior', got {self.cold_start!r}")
+        if self.cold_start == "prior" and not (self.pose_head == "hitch" or self.kinematic_prior):
+            raise ValueError("cold_start='prior' needs the lever arms: pose_head='hitch' or kinematic_prior=True")
+        if self.cold_start == "prior" and self.queue_len < 2:
+            raise ValueError("cold_start='prior' needs queue_len >= 2 (with one frame no sample has history)")
 
 
 ENCODER_PRESETS: dict[str, dict] = {

@@ -45,6 +45,7 @@ from dcap_jax.models.cca import CameraCrossAttention
 from dcap_jax.models.config import DCAPConfig, get_config
 from dcap_jax.models.cta import CameraTemporalAttention
 from dcap_jax.models.encoder import Encoder
+from dcap_jax.models.head import hitch_pose
 from dcap_jax.models.refine import PoseRefiner
 
 __all__ = ["DCAP", "DCAPConfig", "get_config", "validate_inputs", "trainable_mask", "param_counts", "example_inputs",
@@ -120,9 +121,14 @@ class DCAP(nn.Module):
         arms = None if arms is None else arms.astype(jnp.float32)
         kin = None if kin is None else kin.astype(jnp.float32)
         out = self.refine(g, context, camera_mask, arms, kin)
+        poses = out[0] if self.cfg.uncertainty else out
+        if self.cfg.cold_start == "prior":
+            cold = ~jnp.any(history_valid[:, :-1], axis=1)  # (B,) no earlier frame in the queue
+            straight = hitch_pose(jnp.zeros((poses.shape[0], 3), jnp.float32), arms)  # (B, 7)
+            poses = jnp.where(cold[:, None, None], straight[:, None].astype(poses.dtype), poses)
         if self.cfg.uncertainty:
-            return {"pose_enc": out[0], "log_scale": out[1]}
-        return {"pose_enc": out}
+            return {"pose_enc": poses, "log_scale": out[1]}
+        return {"pose_enc": poses}
 
     def __call__(
         self,

@@ -95,6 +95,26 @@ def test_model_rejects_missing_hitch_inputs(hitch_model):
         DCAP(cfg).apply(params, images, ego, valid, arms=arms)
 
 
+def test_cold_start_prior_gives_a_frame_without_history_the_straight_truck(hitch_model):
+    import dataclasses
+
+    cfg, params, (images, ego, _), arms, kin = hitch_model
+    # Sample 0 is a clip's first frame (no history), 1 has one earlier frame, 2 a full queue.
+    valid = jnp.array([[False, False, True], [False, True, True], [True, True, True]])
+    net = DCAP(cfg).apply(params, images, ego, valid, arms=arms, kin=kin)["pose_enc"]
+    cold_cfg = dataclasses.replace(cfg, cold_start="prior")
+    cold = DCAP(cold_cfg).apply(params, images, ego, valid, arms=arms, kin=kin)["pose_enc"]
+    straight = geo.encoding_to_pose(hitch_pose(jnp.zeros((1, 3)), arms[:1]))[0]
+    np.testing.assert_allclose(geo.encoding_to_pose(cold[0]), np.broadcast_to(straight, (cfg.iterations, 4, 4)),
+                               atol=1e-5)
+    assert not np.allclose(geo.encoding_to_pose(net[0]), geo.encoding_to_pose(cold[0]), atol=1e-3)
+    np.testing.assert_array_equal(cold[1:], net[1:])
+    for bad, match in ((dict(cold_start="prior", pose_head="free", kinematic_prior=False), "lever arms"),
+                       (dict(cold_start="prior", queue_len=1), "queue_len"), (dict(cold_start="warm"), "cold_start")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(cfg, **bad).validate()
+
+
 def _drive(T=120):
     """A tractor at 5 m/s through a lane change and a turn; truth from a fine integration."""
     geom = _geom()

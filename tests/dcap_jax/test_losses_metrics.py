@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from dcap_jax import metrics
 from dcap_jax.losses import pose_loss, quat_l1
 from dcap_jax.metrics import format_pose_table, pose_errors, scale_align, summarize
 from dcap_jax.stt4at import geometry
@@ -170,3 +171,13 @@ def test_scale_align_least_squares_and_discard():
     assert valid.tolist() == [True, False] and s[1] == 1.0
     with pytest.raises(ValueError, match="rear_index"):
         scale_align(pred, gt, rear_index=2)
+
+
+def test_clip_time_groups_bucket_frames_by_time_since_the_clip_start():
+    labels = metrics.clip_time_groups(np.array([0, 1, 2, 3, 5, 6, 11, 12, 23]))
+    assert labels.tolist() == ["frame 0", "frames 1-2", "frames 1-2", "frames 3-5", "frames 3-5",
+                               "frames 6-11", "frames 6-11", "frames 12+", "frames 12+"]
+    assert metrics.clip_time_labels() == ["frame 0", "frames 1-2", "frames 3-5", "frames 6-11", "frames 12+"]
+    assert metrics.clip_time_groups(np.array([0, 4]), edges=(0, 4)).tolist() == ["frames 0-3", "frames 4+"]
+    with pytest.raises(ValueError, match="start at 0"):
+        metrics.clip_time_groups(np.array([0]), edges=(1, 3))

@@ -305,3 +305,6 @@ def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_p
     assert own_row["n"] == mean_row["n"] == report["num_frames"] > 0
     for key in ("dT", "rra_rad"):
         np.testing.assert_allclose(mean_row[key], own_row[key], atol=1e-4)
+    clip_time = report["by_clip_time"][own]  # the synthetic clips have 6 frames
+    assert list(clip_time) == ["frame 0", "frames 1-2", "frames 3-5"]
+    assert sum(g["n"] for g in clip_time.values()) == report["num_frames"]
