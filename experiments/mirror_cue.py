@@ -2,6 +2,7 @@
 
     python -m experiments.mirror_cue --pretrained runs/pretrain_mirror_cb --split val
     python -m experiments.mirror_cue --pretrained runs/pretrain_mirror_cb --split test --record docs/results.json
+    python -m experiments.mirror_cue --pretrained runs/pretrain_mirror_cb --ensemble runs/pretrain_mirror_s1 --split val
 
 The encoder pretrained on the mirror rig's dense frames (experiments/configs/pretrain_mirror.py)
 segments the trailer's own body in CAM_MIRROR_LEFT / CAM_MIRROR_RIGHT (val IoU 0.88); its camera
@@ -140,11 +141,30 @@ def confidence_weight(conf: np.ndarray, cams: tuple[int, ...], power: float) -> 
     return conf[:, list(cams)].mean(axis=(1, 2, 3)).astype(np.float64) ** power
 
 
+def member_features(pretrained: str, root: str, split: str, cams: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """The mask profiles (:func:`profile`) of the training split and ``split`` from one more
+    pretrained encoder, which must have been pretrained on ``root``. ``-> {sp: (N_sp, F)}``."""
+    state = pt.restore(pretrained)
+    with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
+        its_root = json.load(f)["pretrain"]["data_root"]
+    if os.path.normpath(its_root) != os.path.normpath(root):
+        raise ValueError(f"ensemble member {pretrained} was pretrained on {its_root}, not {root}")
+    hw = output_size(state.spec.model, state.spec.heads)
+    trailer = SEG_CLASSES.index("trailer")
+    out = {}
+    for sp in ("train", split):
+        frames = pt.load_frames(root, sp, state.spec.model.image_size, hw)
+        out[sp] = profile(pt.predict_frames(state.params, state.spec, frames["images"])["seg"], cams, trailer)
+    return out
+
+
 def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[float, ...] = (),
-        diagnose_lam: float | None = None) -> dict:
+        diagnose_lam: float | None = None, ensemble: tuple[str, ...] = ()) -> dict:
     """Rows ``{name: metrics.summarize(...)}`` per ridge strength on ``split``, plus articulation MAEs;
     ``powers``: also the start fit weighted by :func:`confidence_weight` to each power;
-    ``diagnose_lam``: also ``out["diagnostics"]`` (:func:`diagnose`, with that ridge strength)."""
+    ``diagnose_lam``: also ``out["diagnostics"]`` (:func:`diagnose`, with that ridge strength);
+    ``ensemble``: further pretrained encoders (other seeds or recipes on the same export), each with
+    its own ridge; rows for the mean of all encoders' per-frame articulation, then its causal start."""
     state = pt.restore(pretrained)
     spec = state.spec
     with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
@@ -165,6 +185,7 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
         if diagnose_lam is not None:  # held only then: the training frames' images are large
             kept[sp] = frames
     conf = pred["seg_conf"]
+    members = [member_features(m, root, split, cams) for m in ensemble]
     truck = truck_inputs(root, index)
     r = rows[split]
     y, gt = index.articulation[r], index.T_front_rear[r]
@@ -178,6 +199,14 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
         beta = causal_start(beta_img, truck["kin"][r], index.scene_index[r], index.frame_index[r])
         named = [(f"mirror-view trailer mask, per frame (ridge {lam:g})", beta_img),
                  (f"mirror-view trailer mask + kinematic prior, causal start (ridge {lam:g})", beta)]
+        if members:
+            y_train = index.articulation[rows["train"]]
+            mean_img = np.mean([beta_img] + [fit_ridge(f["train"], y_train, lam)(f[split]) for f in members], axis=0)
+            k = len(members) + 1
+            mean_start = causal_start(mean_img, truck["kin"][r], index.scene_index[r], index.frame_index[r])
+            named += [(f"mirror-view trailer mask, per frame, mean of {k} encoders (ridge {lam:g})", mean_img),
+                      (f"mirror-view trailer mask + kinematic prior, causal start, mean of {k} encoders "
+                       f"(ridge {lam:g})", mean_start)]
         for pw in powers:
             weighted = causal_start(beta_img, truck["kin"][r], index.scene_index[r], index.frame_index[r],
                                     confidence_weight(conf, cams, pw))
@@ -199,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lam", default="1,10,100", help="comma-separated ridge strengths")
     p.add_argument("--weight-power", default="", help="comma-separated powers of the mask confidence that "
                    "weight the start fit (rows added; empty: none)")
+    p.add_argument("--ensemble", default="", help="comma-separated further pretraining runs on the same export: "
+                   "adds the rows of the mean articulation of every encoder")
     p.add_argument("--record", help="results file (docs/results.json) to write the table into")
     p.add_argument("--table-id", default=None)
     p.add_argument("--date", default=time.strftime("%Y-%m-%d", time.gmtime()))
@@ -208,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     powers = tuple(float(v) for v in a.weight_power.split(",") if v)
     lams = tuple(float(v) for v in a.lam.split(","))
-    res = run(a.pretrained, a.split, lams, powers, lams[0] if a.diagnose else None)
+    members = tuple(m for m in a.ensemble.split(",") if m)
+    res = run(a.pretrained, a.split, lams, powers, lams[0] if a.diagnose else None, members)
     print(f"split '{a.split}' of {res['data']} ({res['n']} frames)\n")
     print("| Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) | articulation MAE (rad) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
@@ -222,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         from experiments import results_doc
 
         cmd = f"python -m experiments.mirror_cue --pretrained {a.pretrained} --split {a.split} --lam {a.lam}" + (
-            f" --weight-power {a.weight_power}" if powers else "")
+            f" --weight-power {a.weight_power}" if powers else "") + (f" --ensemble {a.ensemble}" if members else "")
         notes = ["Articulation MAE (rad): " + "; ".join(f"{k} {v:.4f}" for k, v in res["articulation_mae"].items())
                  + "."]
         table = results_doc.make_table(a.table_id or f"mirror_cue_{a.split}",

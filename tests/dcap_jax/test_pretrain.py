@@ -307,3 +307,6 @@ def test_mirror_cue_refuses_an_export_without_mirror_cameras(pretrained):
     run, _, _ = pretrained
     with pytest.raises(ValueError, match="--rig mirror --dense"):
         mirror_cue.run(str(run), "val", (1.0,))
+    # An ensemble member pretrained on another export is refused, naming both exports.
+    with pytest.raises(ValueError, match="was pretrained on .*, not elsewhere"):
+        mirror_cue.member_features(str(run), "elsewhere", "val", (0, 1))
