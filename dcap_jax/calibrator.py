@@ -13,7 +13,8 @@ With ``pose_head="hitch"`` or ``kinematic_prior`` the calibrator needs the truck
 ``dcap_jax.baselines.runner.workshop_geometry``); with ``kinematic_prior`` it also carries the
 off-axle-hitch articulation integrated from every ego motion since the stream started, the state
 that the training data precomputes with :func:`dcap_jax.baselines.hitch.kinematic_prior` (same step,
-same result).
+same result). With ``cold_start="prior"`` the first step of a stream (no history yet) returns the
+straight truck through the lever arms, the workshop calibration, instead of the network's pose.
 """
 
 from __future__ import annotations
