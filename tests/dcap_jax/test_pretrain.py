@@ -87,13 +87,18 @@ def test_camera_bias_lets_the_head_tell_cameras_with_the_same_token_apart():
         params = head.init(jax.random.PRNGKey(0), tokens)
         assert ("camera_bias" in params["params"]) == bias
         opt = optax.adam(3e-2)
-        st = opt.init(params)
         loss = lambda p: jnp.abs(head.apply(p, tokens)[..., :3] - target[..., :3]).mean()  # noqa: E731
-        for _ in range(150):
-            g = jax.grad(loss)(params)
-            upd, st = opt.update(g, st)
-            params = optax.apply_updates(params, upd)
-        fits[bias] = float(loss(params))
+
+        @jax.jit
+        def fit(params):
+            # 150 Adam steps in one compiled loop: op by op they cost seconds of dispatch.
+            def step(_, carry):
+                params, st = carry
+                upd, st = opt.update(jax.grad(loss)(params), st)
+                return optax.apply_updates(params, upd), st
+            return jax.lax.fori_loop(0, 150, step, (params, opt.init(params)))[0]
+
+        fits[bias] = float(loss(fit(params)))
     # Without the bias every camera gets one pose (the best is the median: error 1/3 m per axis-mean).
     assert fits[False] > 0.3 and fits[True] < 0.1
 
