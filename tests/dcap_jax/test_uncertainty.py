@@ -139,7 +139,8 @@ def test_train_step_fits_the_scales():
         state, m = tr.train_step_jit(state, batch, jax.random.fold_in(key, i))
         first = first if first is not None else float(m["loss_nll"])
     assert np.isfinite(float(m["loss"])) and float(m["loss_nll"]) < first - 0.1
-    pred = tr.predict_step(state.params, batch, model)
+    # Jitted: op by op the model's forward costs more than its compile.
+    pred = jax.jit(tr.predict_step, static_argnames="model_cfg")(state.params, batch, model_cfg=model)
     assert pred["T_pred"].shape == (4, 4, 4) and pred["log_scale"].shape == (4, 6)
 
 
