@@ -98,12 +98,22 @@ def test_model_rejects_missing_hitch_inputs(hitch_model):
 def test_cold_start_prior_gives_a_frame_without_history_the_straight_truck(hitch_model):
     import dataclasses
 
-    cfg, params, (images, ego, _), arms, kin = hitch_model
-    # Sample 0 is a clip's first frame (no history), 1 has one earlier frame, 2 a full queue.
+    cfg, params, (_, ego, _), arms, kin = hitch_model
+    # Sample 0 is a clip's first frame (no history), 1 has one earlier frame, 2 a full queue. The
+    # rule sits after CTA and the refinement, so the decoder alone (on random rear tokens) shows it.
     valid = jnp.array([[False, False, True], [False, True, True], [True, True, True]])
-    net = DCAP(cfg).apply(params, images, ego, valid, arms=arms, kin=kin)["pose_enc"]
+    k1, k2 = jax.random.split(jax.random.key(5))
+    rear = jax.random.normal(k1, (3, cfg.queue_len, cfg.token_dim))
+    context = jax.random.normal(k2, (3, cfg.num_cams, cfg.token_dim))
+
     cold_cfg = dataclasses.replace(cfg, cold_start="prior")
-    cold = DCAP(cold_cfg).apply(params, images, ego, valid, arms=arms, kin=kin)["pose_enc"]
+
+    @jax.jit
+    def both(p):  # one program for the two rules
+        return [DCAP(c).apply(p, rear, ego, valid, context, arms=arms, kin=kin, method=DCAP.decode)["pose_enc"]
+                for c in (cfg, cold_cfg)]
+
+    net, cold = both(params)
     straight = geo.encoding_to_pose(hitch_pose(jnp.zeros((1, 3)), arms[:1]))[0]
     np.testing.assert_allclose(geo.encoding_to_pose(cold[0]), np.broadcast_to(straight, (cfg.iterations, 4, 4)),
                                atol=1e-5)
