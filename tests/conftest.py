@@ -14,3 +14,36 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1.0")
 import jax  # noqa: E402,F401
 
 import articulated_sim  # noqa: E402,F401  (imports mujoco.mjx quietly before any test module does)
+
+# The costliest test files, longest first (seconds of a fresh-cache run on the 2-core CPU). With
+# `-n 2 --dist loadfile` a worker takes the next file whenever it is free, so starting the long
+# files first leaves the short ones (every file not named here, in collection order) to fill the
+# gaps, and both workers finish together. xdist's own order (files with the most tests first) sent
+# long files of few tests (the notebook, test_randomize, test_hitch_head) last: one worker then ran
+# on alone for over a minute.
+_COSTLIEST_FIRST = (
+    "dcap_jax/test_pretrain.py",
+    "articulated_sim/test_dataset.py",
+    "dcap_jax/test_train.py",
+    "dcap_jax/test_models.py",
+    "dcap_jax/test_uncertainty.py",
+    "dcap_jax/test_fusion.py",
+    "articulated_sim/test_randomize.py",
+    "dcap_jax/test_hitch_head.py",
+    "articulated_sim/test_render.py",
+    "articulated_sim/test_rollout.py",
+    "test_notebook.py",
+    "dcap_jax/test_experiments.py",
+)
+_TESTS = os.path.dirname(os.path.abspath(__file__))
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order set below
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_COSTLIEST_FIRST)}
+    # Stable: tests keep their order within a file, the other files theirs.
+    items.sort(key=lambda item: rank.get(os.path.relpath(item.path, _TESTS), len(rank)))
