@@ -21,20 +21,25 @@ count on the default preset's val split):
 Ego motion of this run (CTA and the prior): the export's ground-truth ego poses. The encoder is the
 VGGT-shaped stub with random weights, frozen, as in the paper. 6 epochs of 288 steps.
 
-Expected on the 2-core CPU (2026-12-16, fresh clone, venv built, nothing else running): 8 min
-18 s in all (4.0 min generating data/default with the rasterizer and 2 workers, 3.4 min training,
-the rest start-up and the two evaluations);
-then (static calibration per trailer type from the training scenes)
+Expected on the 2-core CPU (2026-12-20, fresh clone, venv included, one helper's short test runs
+beside it for its first minutes): 9 min 38 s in all (about 1 min building the venv, 4.5 min
+generating data/default with the rasterizer and 2 workers, 3.5 min training, the rest start-up
+and the two evaluations); then (static calibration per trailer type from the training scenes)
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
-    | Static Calibration | 1.260 | 1.207 | 0.044 | 0.321 | 0.103 |
-    | dCAP (..., hitch head, kinematic prior) | 0.245 | 0.233 | 0.015 | 0.042 | 0.024 |
+    | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
+    | dCAP (..., hitch head, kinematic prior) | 0.237 | 0.224 | 0.014 | 0.047 | 0.023 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
-    | dCAP (..., hitch head, kinematic prior) | 0.538 | 0.486 | 0.052 | 0.158 | 0.046 |
+    | dCAP (..., hitch head, kinematic prior) | 0.550 | 0.496 | 0.047 | 0.169 | 0.048 |
 
-(the rows are printed as "dCAP (w/ CCA, w/ CTA, hitch head, kinematic prior)"). 3 epochs: val
+(the rows are printed as "dCAP (w/ CCA, w/ CTA, hitch head, kinematic prior)"). Two runs on this
+machine on 2026-12-20 printed these figures exactly; the fresh clone of 2026-12-16 printed 0.245 /
+0.024 (val) and 0.538 / 0.046 (test), from a venv built that day (the cause of the difference was
+not traced). Three seeds averaged, with a clip's first frame from the prior (``python -m
+experiments.eval --ensemble ... --cold-start prior``): val 0.229 m, test 0.480 m / 0.037 rad
+(docs/results.md, ``pose_default_test_cold``). 3 epochs: val
 0.265 m / 0.031 rad. On the earlier mini's val split: paper.py 3.253 m / 0.195 rad, this config
 1.435 / 0.116, with the paper's free head (``model.pose_head=free``) 1.857 / 0.152, without
 augmentation 3.070 / 0.215, without images (``model.use_images=false``) 1.542 / 0.103. What
