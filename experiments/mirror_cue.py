@@ -141,21 +141,28 @@ def confidence_weight(conf: np.ndarray, cams: tuple[int, ...], power: float) -> 
     return conf[:, list(cams)].mean(axis=(1, 2, 3)).astype(np.float64) ** power
 
 
-def member_features(pretrained: str, root: str, split: str, cams: tuple[int, ...]) -> dict[str, np.ndarray]:
-    """The mask profiles (:func:`profile`) of the training split and ``split`` from one more
-    pretrained encoder, which must have been pretrained on ``root``. ``-> {sp: (N_sp, F)}``."""
-    state = pt.restore(pretrained)
+def pretrained_root(pretrained: str) -> str:
+    """The export a pretraining run was trained on (its ``pretrain_metrics.json``)."""
     with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
-        its_root = json.load(f)["pretrain"]["data_root"]
+        return json.load(f)["pretrain"]["data_root"]
+
+
+def member_features(pretrained: str, root: str, images: dict[str, np.ndarray],
+                    cams: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """The mask profiles (:func:`profile`) of one more pretrained encoder, which must have been
+    pretrained on ``root`` at the size of ``images[sp] (N_sp, S, H, W, 3)`` (the frames :func:`run`
+    already loaded). ``-> {sp: (N_sp, F)}``."""
+    its_root = pretrained_root(pretrained)
     if os.path.normpath(its_root) != os.path.normpath(root):
         raise ValueError(f"ensemble member {pretrained} was pretrained on {its_root}, not {root}")
-    hw = output_size(state.spec.model, state.spec.heads)
+    state = pt.restore(pretrained)
+    size = tuple(next(iter(images.values())).shape[2:4])
+    if tuple(state.spec.model.image_size) != size:
+        raise ValueError(f"ensemble member {pretrained} reads {tuple(state.spec.model.image_size)} images, "
+                         f"the first encoder {size}")
     trailer = SEG_CLASSES.index("trailer")
-    out = {}
-    for sp in ("train", split):
-        frames = pt.load_frames(root, sp, state.spec.model.image_size, hw)
-        out[sp] = profile(pt.predict_frames(state.params, state.spec, frames["images"])["seg"], cams, trailer)
-    return out
+    return {sp: profile(pt.predict_frames(state.params, state.spec, im)["seg"], cams, trailer)
+            for sp, im in images.items()}
 
 
 def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[float, ...] = (),
@@ -167,8 +174,7 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
     its own ridge; rows for the mean of all encoders' per-frame articulation, then its causal start."""
     state = pt.restore(pretrained)
     spec = state.spec
-    with open(os.path.join(pretrained, "pretrain_metrics.json")) as f:
-        root = json.load(f)["pretrain"]["data_root"]
+    root = pretrained_root(pretrained)
     index = reader.load_frame_index(root, check=False)
     cams = tuple(index.cameras.index(c) for c in MIRROR_CAMS if c in index.cameras)
     if len(cams) != len(MIRROR_CAMS):
@@ -176,7 +182,7 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
     splits = reader.read_splits(root)
     trailer = SEG_CLASSES.index("trailer")
     hw = output_size(spec.model, spec.heads)
-    feats, rows, kept = {}, {}, {}
+    feats, rows, kept, images = {}, {}, {}, {}
     for sp in ("train", split):
         frames = pt.load_frames(root, sp, spec.model.image_size, hw)
         pred = pt.predict_frames(state.params, spec, frames["images"])
@@ -184,8 +190,10 @@ def run(pretrained: str, split: str, lams: tuple[float, ...], powers: tuple[floa
         rows[sp] = index.frames_of(list(splits[rig.SPLIT_KEYS[sp]]))
         if diagnose_lam is not None:  # held only then: the training frames' images are large
             kept[sp] = frames
+        if ensemble:  # the members read the same images
+            images[sp] = frames["images"]
     conf = pred["seg_conf"]
-    members = [member_features(m, root, split, cams) for m in ensemble]
+    members = [member_features(m, root, images, cams) for m in ensemble]
     truck = truck_inputs(root, index)
     r = rows[split]
     y, gt = index.articulation[r], index.T_front_rear[r]

@@ -314,4 +314,8 @@ def test_mirror_cue_refuses_an_export_without_mirror_cameras(pretrained):
         mirror_cue.run(str(run), "val", (1.0,))
     # An ensemble member pretrained on another export is refused, naming both exports.
     with pytest.raises(ValueError, match="was pretrained on .*, not elsewhere"):
-        mirror_cue.member_features(str(run), "elsewhere", "val", (0, 1))
+        mirror_cue.member_features(str(run), "elsewhere", {"val": np.zeros((1, 6, 8, 8, 3), np.uint8)}, (0, 1))
+    # One pretrained at another image size is refused, naming both sizes.
+    with pytest.raises(ValueError, match=r"reads \(.*\) images, the first encoder \(8, 8\)"):
+        mirror_cue.member_features(str(run), mirror_cue.pretrained_root(str(run)),
+                                   {"val": np.zeros((1, 6, 8, 8, 3), np.uint8)}, (0, 1))
