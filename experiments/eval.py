@@ -71,10 +71,13 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     the parameters are the same).
 
     Returns ``{"step", "split", "rows": {name: summary}, "by_maneuver": {name: {maneuver: summary}},
-    "table", "maneuver_table"}``; also written to ``<run_dir>/eval_<split>_<step>.{json,md}``.
+    "by_clip_time": {name: {bucket: summary}}, "ensemble", "cold_start", "table", "maneuver_table",
+    "clip_time_table"}``; also written to ``<run_dir>/eval_<split>_<step>[tags].{json,md}``.
     """
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
-    with_rule = (lambda m: m) if cold_start is None else (lambda m: dataclasses.replace(m, cold_start=cold_start))
+    def with_rule(m):
+        return m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
+
     model_cfg = with_rule(model_cfg)
     model_cfg.validate()
     split = split or "test"
@@ -90,6 +93,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     for member in ensemble:
         m_params, m_model, m_cfg, _ = ckpt.load_params(member, step)
         m_model = with_rule(m_model)
+        m_model.validate()
         for what, mine, theirs in (("dataset", cfg.data.root, m_cfg.data.root),
                                    ("image size", model_cfg.image_size, m_model.image_size),
                                    ("truck inputs", dcap.needs_arms(model_cfg), dcap.needs_arms(m_model)),
