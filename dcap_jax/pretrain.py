@@ -477,9 +477,9 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
     log.info("pretraining %s on %d frames x %d cameras for %d steps, run folder %s", cfg.name, n,
              frames["images"].shape[1], cfg.num_steps, run_dir)
     t0, history = time.perf_counter(), []
+    keys = ("images", "depth", "seg", "pose_enc") + (("seg_image",) if cfg.recolour > 0 else ())
     for step in range(cfg.num_steps):
         idx = np.random.default_rng([cfg.seed, step]).choice(n, cfg.batch_size, replace=False)
-        keys = ("images", "depth", "seg", "pose_enc") + (("seg_image",) if cfg.recolour > 0 else ())
         batch = {k: jnp.asarray(frames[k][idx]) for k in keys}
         state, logs = _step_jit(state, batch)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.num_steps:
