@@ -116,7 +116,7 @@ def collect(data: str, split: str = "val", runs: list[str] | None = None, normal
     """
     val = runner.load_split(data, split)
     train = runner.load_split(data, "train")
-    pred = runner.run_baselines(val, runner.static_per_trailer_type(train))
+    pred = runner.run_baselines(val, runner.static_per_trailer_type(train), runner.fit_start_shrink(train))
     valid = {k: np.ones(len(val.rows), bool) for k in pred}
     notes: list[str] = []
     if colmap:

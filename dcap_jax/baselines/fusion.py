@@ -31,9 +31,10 @@ lateral slip across the track (``pos_process``), the hitch model's own one-step 
 
 The start articulation is two hypotheses (a two-component Gaussian sum, both filters run side
 by side): the training prior (``beta_mean``, ``beta_std``), and the steady state of the first
-odometry sample's curvature (:func:`steady_state_articulation`; ``beta_ss_share`` of training
-clips start near it, spread ``beta_ss_std``). Each is weighed by how well it explains the reports
-so far (the bounded likelihood of :func:`gated_update`); the output is the moment-matched mixture.
+odometry sample's curvature (:func:`dcap_jax.baselines.hitch.steady_state_articulation`;
+``beta_ss_share`` of training clips start near it, spread ``beta_ss_std``). Each is weighed by
+how well it explains the reports so far (the bounded likelihood of :func:`gated_update`); the
+output is the moment-matched mixture.
 A clip's first frame otherwise knows the tractor's yaw, and so the articulation, only from one
 GNSS heading. With no report at all the weights stay at the prior shares.
 
@@ -193,17 +194,6 @@ def predict_state(x: jax.Array, u: jax.Array, geom: HitchGeometry, dt: float) ->
     beta = hitch._rk4(x[BETA], v0, w0, v1, w1, geom, dt)
     return (x.at[PX].add(vm * jnp.cos(mid) * dt).at[PY].add(vm * jnp.sin(mid) * dt).at[YAW].add(wm * dt)
             .at[BETA].set(beta).at[DCAP_ERR].multiply(u[ODO:ODO + 6]))
-
-
-def steady_state_articulation(v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
-    """The articulation at which the hitch model holds still on a curve of curvature ``yaw_rate / v``:
-    ``v sin b - M w cos b = L2 w`` (:func:`hitch.articulation_rate` = 0), i.e.
-    ``b = atan(M k) + asin(L2 k / sqrt(1 + M^2 k^2))``. NaN where ``|v| < 0.5`` m/s or the curve is
-    too tight for a steady state."""
-    k = yaw_rate / jnp.where(jnp.abs(v) < 0.5, jnp.nan, v)
-    M, L2 = geom.hitch_offset, geom.trailer_wheelbase
-    arg = L2 * k / jnp.sqrt(1.0 + (M * k) ** 2)
-    return jnp.where(jnp.abs(arg) <= 1.0, jnp.arctan(M * k) + jnp.arcsin(jnp.clip(arg, -1.0, 1.0)), jnp.nan)
 
 
 def process_cov(x: jax.Array, u: jax.Array, noise: FusionNoise, geom: HitchGeometry, dt: float) -> jax.Array:
@@ -435,7 +425,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     n = x0.shape[0]
     # Two hypotheses on the start articulation (a Gaussian sum, weighted by how well each explains
     # the reports so far): the training prior, and the steady state of the first odometry sample.
-    beta_ss = steady_state_articulation(odo[0, 2], odo[0, 3], geom).astype(dtype)
+    beta_ss = hitch.steady_state_articulation(odo[0, 2], odo[0, 3], geom).astype(dtype)
     ok_ss = odo_ok[0] & jnp.isfinite(beta_ss) & (noise.beta_ss_share > 0)
     x0s = jnp.stack([x0, x0.at[BETA].set(jnp.where(ok_ss, beta_ss, x0[BETA]))])
     P0s = jnp.stack([P0, P0.at[BETA, BETA].set(jnp.asarray(noise.beta_ss_std, dtype) ** 2)])
@@ -602,7 +592,8 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         acc["pr"].append(rpy[:, :2])
         acc["dpr"].append(np.diff(rpy[:, :2], axis=0))
         acc["art"].append(beta)
-        acc["ss"].append(beta[0] - float(steady_state_articulation(jnp.asarray(v[0]), jnp.asarray(s.yaw_rate[0]), g)))
+        ss = hitch.steady_state_articulation(jnp.asarray(v[0]), jnp.asarray(s.yaw_rate[0]), g)
+        acc["ss"].append(beta[0] - float(ss))
     cat = {k: np.concatenate([np.atleast_1d(np.asarray(x, np.float64)) for x in v]) if v else np.zeros(1)
            for k, v in acc.items()}
 

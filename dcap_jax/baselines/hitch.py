@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dcap_jax.stt4at import geometry as geo
@@ -111,6 +112,46 @@ def _rate(beta, v, yaw_rate, M, L2):
 def articulation_rate(beta: jax.Array, v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
     """d(beta)/dt of the off-axle-hitch model."""
     return _rate(beta, v, yaw_rate, geom.hitch_offset, geom.trailer_wheelbase)
+
+
+def steady_state_articulation(v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """The articulation at which the hitch model holds still on a curve of curvature ``yaw_rate / v``:
+    ``v sin b - M w cos b = L2 w`` (:func:`articulation_rate` = 0), i.e.
+    ``b = atan(M k) + asin(L2 k / sqrt(1 + M^2 k^2))``. NaN where ``|v| < 0.5`` m/s or the curve is
+    too tight for a steady state."""
+    k = yaw_rate / jnp.where(jnp.abs(v) < 0.5, jnp.nan, v)
+    M, L2 = geom.hitch_offset, geom.trailer_wheelbase
+    arg = L2 * k / jnp.sqrt(1.0 + (M * k) ** 2)
+    return jnp.where(jnp.abs(arg) <= 1.0, jnp.arctan(M * k) + jnp.arcsin(jnp.clip(arg, -1.0, 1.0)), jnp.nan)
+
+
+def fit_start_shrink(beta_ss: jax.Array, beta0: jax.Array) -> float:
+    """The factor ``k`` of the start guess ``beta0 ~ k * beta_ss`` by least squares over clips.
+
+    ``beta_ss (N,)``: the steady-state articulation of each clip's first odometry sample
+    (:func:`steady_state_articulation`, NaN where there is none), ``beta0 (N,)`` the clip's true
+    start. Most clips start on their curve's steady state, but a clip that starts as the tractor
+    turns in finds the trailer still straight, far from it: the full steady state (``k = 1``)
+    then misses by the whole articulation, zero (``k = 0``) misses every clip on a curve, and the
+    least-squares ``k`` weighs the two. Fit it on training clips only. 0 (start from zero) if no
+    clip has a nonzero steady state: nothing then says how far to trust one.
+    """
+    ss, b0 = np.asarray(beta_ss, np.float64), np.asarray(beta0, np.float64)
+    if ss.shape != b0.shape or ss.ndim != 1:
+        raise ValueError(f"fit_start_shrink: beta_ss and beta0 must both be (N,), got {ss.shape} and {b0.shape}")
+    ok = np.isfinite(ss) & np.isfinite(b0)
+    den = float(ss[ok] @ ss[ok])
+    if den <= 0.0:
+        return 0.0
+    return float(ss[ok] @ b0[ok]) / den
+
+
+def steady_state_start(speed0: jax.Array, yaw_rate0: jax.Array, geom: HitchGeometry, shrink: float | jax.Array
+                       ) -> jax.Array:
+    """A clip's start articulation from its first odometry sample alone: ``shrink`` times the
+    steady state (:func:`fit_start_shrink`), zero where the sample has no steady state."""
+    ss = steady_state_articulation(speed0, yaw_rate0, geom)
+    return shrink * jnp.where(jnp.isfinite(ss), ss, 0.0)
 
 
 def articulation_step(beta: jax.Array, ego_motion: jax.Array, hitch_offset: jax.Array,

@@ -51,9 +51,10 @@ GNSS_HITCH = "GNSS-IMU + hitch constraint"
 KINEMATICS = "Hitch kinematics (odometry)"
 KINEMATICS_GNSS = "Hitch kinematics + GNSS bearing"
 KINEMATICS_IDEAL = "Hitch kinematics (noise-free odometry)"
-BASELINES = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_GNSS)
+KINEMATICS_NO_GNSS = "Hitch kinematics (odometry, no GNSS)"
+BASELINES = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_NO_GNSS, KINEMATICS_GNSS)
 """Row names of :func:`image_free_baselines`, in table order."""
-TABLE_ROWS = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_IDEAL, KINEMATICS_GNSS)
+TABLE_ROWS = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_NO_GNSS, KINEMATICS_IDEAL, KINEMATICS_GNSS)
 """Row names of :func:`run_baselines`: the baselines plus the noise-free odometry ablation."""
 
 
@@ -400,24 +401,30 @@ def hitch_bearing_articulation(tractor: kalman.GnssImu, trailer: kalman.GnssImu,
 def image_free_baselines(tractor: kalman.GnssImu, trailer: kalman.GnssImu, geom: hitch.HitchGeometry,
                          speed: jax.Array, yaw_rate: jax.Array, T_static: jax.Array, dt: float = 0.1,
                          speed_true: jax.Array | None = None, yaw_rate_true: jax.Array | None = None,
-                         ) -> dict[str, jax.Array]:
+                         start_shrink: float | jax.Array = 0.0) -> dict[str, jax.Array]:
     """Every baseline that needs no image, on one sequence: ``{row name: T_front_rear (T, 4, 4)}``.
 
     ``speed (T,)`` and ``yaw_rate (T,)`` are the tractor's measured odometry (wheel speed with its
     noise and scale error, biased gyro), ``T_static (4, 4)`` the static calibration. With
     ``speed_true`` and ``yaw_rate_true (T,)`` the noise-free ablation row ``KINEMATICS_IDEAL`` is
-    added (same start, the odometry's errors removed). Pure: jit it with ``dt`` static, vmap it
-    over sequences (see experiments/sweep.py).
+    added (same start, the odometry's errors removed). ``KINEMATICS_NO_GNSS`` is the same
+    odometry with no GNSS at all, as a vision-only calibrator has it: it starts at
+    ``start_shrink`` times the steady state of the first odometry sample
+    (:func:`hitch.steady_state_start`; :func:`fit_start_shrink` on the training split; 0: from
+    zero). Pure: jit it with ``dt`` static, vmap it over sequences (see experiments/sweep.py).
     """
     beta_meas, std = hitch_bearing_articulation(tractor, trailer, geom)
     # Odometry alone cannot know the articulation at the start: it starts from the first GNSS fix.
     beta_kin = hitch.hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=beta_meas[0])
     beta_corr = hitch.hitch_kinematics_corrected(speed, yaw_rate, beta_meas, std, geom, dt=dt)
+    beta_start = hitch.steady_state_start(speed[0], yaw_rate[0], geom, start_shrink)
+    beta_free = hitch.hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=beta_start)
     out = {
         STATIC: jnp.broadcast_to(T_static, (speed.shape[0], 4, 4)),
         KF: kalman.gnss_imu_kf(tractor, trailer, geom, dt=dt),
         GNSS_HITCH: kalman.gnss_hitch_estimator(tractor, trailer, geom, dt=dt),
         KINEMATICS: hitch.front_rear_from_articulation(beta_kin, geom),
+        KINEMATICS_NO_GNSS: hitch.front_rear_from_articulation(beta_free, geom),
         KINEMATICS_GNSS: hitch.front_rear_from_articulation(beta_corr, geom),
     }
     if speed_true is not None and yaw_rate_true is not None:
@@ -429,28 +436,38 @@ def image_free_baselines(tractor: kalman.GnssImu, trailer: kalman.GnssImu, geom:
 image_free_baselines_jit = jax.jit(image_free_baselines, static_argnames="dt")
 
 
-def scene_baselines(scene: SceneData, T_static: np.ndarray) -> dict[str, np.ndarray]:
+def fit_start_shrink(train: Split) -> float:
+    """:func:`hitch.fit_start_shrink` over the scenes of ``train`` (a training split): their first
+    odometry sample's steady-state articulation against their true start."""
+    ss = [float(hitch.steady_state_articulation(jnp.float32(s.speed[0]), jnp.float32(s.yaw_rate[0]), s.geometry))
+          for s in train.scenes]
+    return hitch.fit_start_shrink(np.asarray(ss), np.asarray([s.articulation[0] for s in train.scenes]))
+
+
+def scene_baselines(scene: SceneData, T_static: np.ndarray, start_shrink: float = 0.0) -> dict[str, np.ndarray]:
     """:func:`image_free_baselines` on one exported scene (float64 numpy out)."""
     require_sensors(scene, need_gnss=True)
     tractor, trailer = _units32(scene)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     out = image_free_baselines_jit(tractor, trailer, scene.geometry, f32(scene.speed), f32(scene.yaw_rate),
                                    f32(T_static), dt=scene.dt, speed_true=f32(scene.speed_true),
-                                   yaw_rate_true=f32(scene.yaw_rate_true))
+                                   yaw_rate_true=f32(scene.yaw_rate_true), start_shrink=f32(start_shrink))
     return {k: np.asarray(v, np.float64) for k, v in out.items()}
 
 
-def run_baselines(split: Split, T_static: dict[str, np.ndarray] | np.ndarray) -> dict[str, np.ndarray]:
+def run_baselines(split: Split, T_static: dict[str, np.ndarray] | np.ndarray,
+                  start_shrink: float = 0.0) -> dict[str, np.ndarray]:
     """:func:`scene_baselines` over every scene, concatenated: ``{row name (TABLE_ROWS): (N, 4, 4)}``.
 
-    ``T_static``: one ``(4, 4)`` or ``{trailer type: (4, 4)}`` (:func:`static_per_trailer_type`).
+    ``T_static``: one ``(4, 4)`` or ``{trailer type: (4, 4)}`` (:func:`static_per_trailer_type`);
+    ``start_shrink``: the GNSS-free row's start (:func:`fit_start_shrink` on the training split).
     """
     per_scene = []
     for s in split.scenes:
         Ts = T_static if isinstance(T_static, np.ndarray) else T_static.get(s.trailer_type)
         if Ts is None:
             raise ValueError(f"no static calibration for trailer type {s.trailer_type!r} (scene {s.name})")
-        per_scene.append(scene_baselines(s, Ts))
+        per_scene.append(scene_baselines(s, Ts, start_shrink))
     return {k: np.concatenate([p[k] for p in per_scene]) for k in TABLE_ROWS}
 
 

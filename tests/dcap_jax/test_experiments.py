@@ -7,13 +7,14 @@ readings of both units) is shared by every test.
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from articulated_sim import gnss
 from articulated_sim.nuscenes import export, synthetic
 from dcap_jax import metrics
-from dcap_jax.baselines import runner
+from dcap_jax.baselines import hitch, runner
 
 NUM_SCENES, NUM_FRAMES = 5, 24
 
@@ -75,7 +76,7 @@ def splits(export_root):
 @pytest.fixture(scope="module")
 def baseline_preds(splits):
     train, val = splits
-    return runner.run_baselines(val, runner.static_per_trailer_type(train))
+    return runner.run_baselines(val, runner.static_per_trailer_type(train), runner.fit_start_shrink(train))
 
 
 def test_fit_pivot_recovers_the_fifth_wheel(splits):
@@ -181,6 +182,13 @@ def test_baselines_cover_the_split_and_use_the_articulation(splits, baseline_pre
     assert dT[runner.KINEMATICS_GNSS] < dT[runner.STATIC]
     assert dT[runner.GNSS_HITCH] < 0.5
     assert not np.allclose(baseline_preds[runner.KINEMATICS_IDEAL], baseline_preds[runner.KINEMATICS])
+    # The GNSS-free row starts each clip at the fitted share of its first sample's steady state.
+    k = runner.fit_start_shrink(splits[0])
+    first = np.cumsum([0] + [len(s.rows) for s in val.scenes[:-1]])  # run_baselines concatenates scenes
+    for s, row in zip(val.scenes, first):
+        beta0 = hitch.steady_state_start(jnp.float32(s.speed[0]), jnp.float32(s.yaw_rate[0]), s.geometry, k)
+        np.testing.assert_allclose(baseline_preds[runner.KINEMATICS_NO_GNSS][row],
+                                   np.asarray(hitch.front_rear_from_articulation(beta0, s.geometry)), atol=1e-5)
 
 
 def test_kinematic_baselines_read_the_exported_wheel_speed(splits):

@@ -330,8 +330,17 @@ def test_steady_state_articulation_holds_the_hitch_still():
     geom = _geometry()
     v = jnp.array([8.0, 8.0, 3.0, -4.0, 0.1, 3.0])
     w = jnp.array([0.0, 0.2, -0.12, 0.1, 0.1, -0.3])
-    beta = fusion.steady_state_articulation(v, w, geom)
+    beta = hitch.steady_state_articulation(v, w, geom)
     # No curvature from a standing truck; no steady state on a curve tighter than the trailer.
     assert np.isnan(float(beta[4])) and np.isnan(float(beta[5]))
     np.testing.assert_allclose(np.asarray(hitch.articulation_rate(beta[:4], v[:4], w[:4], geom)), 0.0, atol=1e-5)
     assert float(beta[0]) == 0.0 and float(beta[1]) > 0.05 and float(beta[2]) < -0.05
+    # The GNSS-free start guess: the least-squares share of the steady state, zero without one.
+    k = hitch.fit_start_shrink(np.array([0.2, -0.1, np.nan, 0.3]), np.array([0.1, -0.05, 0.4, 0.15]))
+    assert k == pytest.approx(0.5)
+    start = hitch.steady_state_start(v, w, geom, k)
+    np.testing.assert_allclose(np.asarray(start[:4]), 0.5 * np.asarray(beta[:4]), rtol=1e-6)
+    assert float(start[4]) == 0.0 and float(start[5]) == 0.0
+    assert hitch.fit_start_shrink(np.array([0.0, np.nan]), np.array([0.1, 0.2])) == 0.0
+    with pytest.raises(ValueError, match=r"must both be \(N,\)"):
+        hitch.fit_start_shrink(np.zeros(3), np.zeros(2))
