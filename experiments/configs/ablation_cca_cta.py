@@ -3,11 +3,15 @@
 Run:
     python -m experiments.train --config ablation_cca_cta
 
-Expected, with data/mini present (the 18-scene mini, 2-core CPU, 2026-12-12): about 1.5 minutes of
-training and evaluation, then the pose table on the validation split (144 frames) with
+Expected on `data/default` (generated first if missing; 2-core CPU, partly shared, 2026-12-20, measured as
+runs/abl/paper, the same config as configs/paper.py): about 2.3 minutes of training and evaluation
+once the data exists, then the pose tables of the validation split (312 frames) and of the
+held-out-town test split (552 frames) with
 
-    | Static Calibration | 4.936 | ... | 0.329 |
-    | dCAP (w/ CCA, w/ CTA) | 3.253 | ... | 0.195 |
+    val:  | Static Calibration | 1.259 | ... | 0.103 |
+          | dCAP (w/ CCA, w/ CTA) | 1.949 | ... | 0.082 |
+    test: | Static Calibration | 1.475 | ... | 0.106 |
+          | dCAP (w/ CCA, w/ CTA) | 5.813 | ... | 1.110 |
 
 (ΔT m, RRA rad). Compare the four ablation runs with `python -m experiments.pose_table`, or
 re-evaluate this one with `python -m experiments.eval --run runs/ablation_cca_cta`.

@@ -3,11 +3,15 @@
 Run:
     python -m experiments.train --config ablation_cta
 
-Expected, with data/mini present (the 18-scene mini, 2-core CPU, 2026-12-12): about 1.5 minutes of
-training and evaluation, then the pose table on the validation split (144 frames) with
+Expected on `data/default` (generated first if missing; 2-core CPU, partly shared, 2026-12-20, measured as
+runs/abl/ablation_cta): about 1.9 minutes of training and evaluation
+once the data exists, then the pose tables of the validation split (312 frames) and of the
+held-out-town test split (552 frames) with
 
-    | Static Calibration | 4.936 | ... | 0.329 |
-    | dCAP (w/o CCA, w/ CTA) | 2.346 | ... | 0.178 |
+    val:  | Static Calibration | 1.259 | ... | 0.103 |
+          | dCAP (w/o CCA, w/ CTA) | 1.872 | ... | 0.064 |
+    test: | Static Calibration | 1.475 | ... | 0.106 |
+          | dCAP (w/o CCA, w/ CTA) | 1.932 | ... | 0.113 |
 
 (ΔT m, RRA rad). Compare the four ablation runs with `python -m experiments.pose_table`, or
 re-evaluate this one with `python -m experiments.eval --run runs/ablation_cta`.

@@ -1,8 +1,10 @@
 """The paper's dCAP (CCA + CTA, free 7-D pose head, 3-frame CTA, no augmentation), tiny, on `default`.
 
-Now trained on the `default` preset (3 epochs, the 864 steps it took on the earlier mini); the
-figures below were measured on the earlier 18-scene mini and were not re-measured on `default`
-this session.
+Now trained on the `default` preset (3 epochs, the 864 steps it took on the earlier mini). On
+`default` (2-core CPU, partly shared, 2026-12-20, runs/abl/paper: about 2.3 min of training and
+evaluation once data/default exists) it prints val 1.949 m / 0.082 rad (static 1.259 / 0.103) and
+test 5.813 m / 1.110 rad (static 1.475 / 0.106): worse than static on the held-out towns. The
+figures further below are the earlier 18-scene mini's.
 
 This was `make train`'s config until the hitch head and the kinematic prior (experiments/configs/
 default.py); it stays as the paper's reference row and the base of the four ablation configs.
