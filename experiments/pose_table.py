@@ -7,7 +7,8 @@
 
 Rows: Static Calibration (one shot per trailer type, straightest train frame), the paper's
 GNSS-IMU Kalman filter, the GNSS-IMU estimator with the hitch constraint, hitch kinematics from
-odometry with and without GNSS-bearing correction, COLMAP (``--colmap``, needs pycolmap) and any
+odometry with and without GNSS-bearing correction and with no GNSS at all (started at the share of
+the first odometry sample's steady state fitted on the training split), COLMAP (``--colmap``, needs pycolmap) and any
 normalized-scale method given as a pose file (``--normalized NAME=FILE.npz``, format in
 :mod:`dcap_jax.baselines.runner`) after the appendix's per-frame scale alignment, then one row per
 ``--run`` folder (default: the four ablation runs under runs/; a missing folder is skipped with a

@@ -417,3 +417,16 @@ def test_sweep_evaluates_vmapped_cells_and_rejects_undrivable_ones(export_root):
     assert scs[0] is None and scs[1] is not None and len(notes) == 1
     with pytest.raises(ValueError, match="maneuver"):
         sweep.SweepConfig(maneuver="wheelie").validate()
+
+
+def test_kinematic_start_rows_put_the_true_start_first(splits):
+    from experiments import kinematic_start as ks
+
+    _, val = splits
+    rows = ks.start_rows(val, 0.0)
+    assert set(rows) == {ks.ZERO, ks.STEADY, ks.SHARE, ks.TRUE}
+    assert all(r["n"] == len(val.rows) for r in rows.values())
+    assert rows[ks.SHARE]["dT"] == pytest.approx(rows[ks.ZERO]["dT"])  # a share of 0 is the zero start
+    assert ks.start_rows(val, 1.0)[ks.SHARE]["dT"] == pytest.approx(rows[ks.STEADY]["dT"])
+    # The synthetic val clip turns from a straight trailer: the steady state is far off, the truth is not.
+    assert rows[ks.TRUE]["dT"] < 0.1 * rows[ks.STEADY]["dT"]
