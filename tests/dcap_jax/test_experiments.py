@@ -5,6 +5,7 @@ readings of both units) is shared by every test.
 """
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +134,25 @@ def test_fitted_values_read_training_scenes_only(tmp_path):
     assert data.split_scenes(root, "test") == ["scene-0000"]
     held_out = set(data.split_scenes(root, "val")) | {"scene-0000"}
     assert held_out.isdisjoint(data.split_scenes(root, "train"))
+
+    # experiments.resplit: a view of the same export whose val split is a whole training town.
+    from experiments import resplit
+
+    view = str(tmp_path / "view")
+    resplit.resplit(root, ["TownB"], view)
+    assert sorted(data.split_scenes(view, "val")) == ["scene-0002", "scene-0004"]
+    assert sorted(data.split_scenes(view, "train")) == ["scene-0001", "scene-0003"]
+    assert data.split_scenes(view, "test") == ["scene-0000"]
+    assert os.path.islink(os.path.join(view, "samples"))
+    assert [sc.name for sc in runner.load_split(view, "val").scenes] == data.split_scenes(view, "val")
+    with pytest.raises(ValueError, match="are test towns"):
+        resplit.resplit(root, ["TownC"], str(tmp_path / "v2"))
+    with pytest.raises(ValueError, match="no train or val scene"):
+        resplit.resplit(root, ["Nowhere"], str(tmp_path / "v2"))
+    with pytest.raises(FileExistsError):
+        resplit.resplit(root, ["TownA"], view)
+    assert not os.path.exists(tmp_path / "v2") and sorted(data.split_scenes(view, "train")) == ["scene-0001",
+                                                                                             "scene-0003"]
 
     def fitted():
         geo = {s: np.concatenate([np.ravel(np.asarray(v))
