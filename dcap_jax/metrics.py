@@ -82,6 +82,34 @@ def summarize(errors: dict[str, np.ndarray], groups: Sequence | np.ndarray | Non
     return out
 
 
+def clip_bootstrap_diff(err_a, err_b, clip, num: int = 2000, level: float = 0.9, seed: int = 0) -> dict:
+    """How sure a split is that method A's mean error differs from method B's, over its clips.
+
+    ``err_a``, ``err_b (N,)``: per-frame errors of two methods on the same frames (e.g.
+    ``pose_errors(...)["dT"]``), ``clip (N,)`` the clip (scene) of each frame. Frames of one clip
+    are not independent (one bad start spoils them all), so the paired bootstrap resamples whole
+    clips with replacement, ``num`` times, and recomputes the frame-mean difference A - B.
+    Returns ``{"diff", "lo", "hi", "clips"}``: the split's difference, the central ``level``
+    interval of the resampled ones, the number of clips. An interval that holds 0 means the split
+    cannot rank the two.
+    """
+    a, b = np.asarray(err_a, np.float64), np.asarray(err_b, np.float64)
+    labels = np.asarray(clip)
+    if not (a.shape == b.shape == labels.shape) or a.ndim != 1:
+        raise ValueError(f"err_a, err_b and clip must all be (N,), got {a.shape}, {b.shape} and {labels.shape}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    names, inv = np.unique(labels, return_inverse=True)
+    # Per clip: the summed difference and the frame count, so a resample's mean is two dot products.
+    d_sum = np.bincount(inv, weights=a - b, minlength=len(names))
+    count = np.bincount(inv, minlength=len(names)).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(0, len(names), (num, len(names)))
+    picks = np.stack([np.bincount(row, minlength=len(names)) for row in draws]).astype(np.float64)
+    boot = (picks @ d_sum) / (picks @ count)
+    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    return {"diff": float(d_sum.sum() / count.sum()), "lo": float(lo), "hi": float(hi), "clips": int(len(names))}
+
+
 CLIP_TIME_EDGES = (0, 1, 3, 6, 12)
 """Frame indices where the buckets of :func:`clip_time_groups` start (10 Hz: 0, 0.1, 0.3, 0.6, 1.2 s)."""
 

@@ -450,3 +450,20 @@ def test_kinematic_start_rows_put_the_true_start_first(splits):
     assert ks.start_rows(val, 1.0)[ks.SHARE]["dT"] == pytest.approx(rows[ks.STEADY]["dT"])
     # The synthetic val clip turns from a straight trailer: the steady state is far off, the truth is not.
     assert rows[ks.TRUE]["dT"] < 0.1 * rows[ks.STEADY]["dT"]
+
+
+def test_compare_bootstraps_two_methods_of_a_predictions_file(tmp_path):
+    from experiments import compare
+
+    clip = np.repeat(np.array([f"scene-{i:04d}" for i in range(6)]), 4)
+    T_gt = np.tile(np.eye(4), (len(clip), 1, 1))
+    worse = T_gt.copy()
+    worse[:, 0, 3] = 0.3  # 0.3 m off on every frame
+    path = tmp_path / "predictions.npz"
+    np.savez(path, methods=np.array(["good", "worse"]), T_pred=np.stack([T_gt, worse]), T_gt=T_gt, scene=clip)
+    out = compare.compare(str(path), "good", "worse", num=200)
+    assert out["dT"]["clips"] == 6 and out["dT"]["diff"] == pytest.approx(-0.3)
+    assert out["dT"]["lo"] == pytest.approx(-0.3) and out["dT"]["hi"] == pytest.approx(-0.3)
+    assert out["rra_rad"]["diff"] == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="has no method"):
+        compare.compare(str(path), "good", "dCAP")

@@ -181,3 +181,19 @@ def test_clip_time_groups_bucket_frames_by_time_since_the_clip_start():
     assert metrics.clip_time_groups(np.array([0, 4]), edges=(0, 4)).tolist() == ["frames 0-3", "frames 4+"]
     with pytest.raises(ValueError, match="start at 0"):
         metrics.clip_time_groups(np.array([0]), edges=(1, 3))
+
+
+def test_clip_bootstrap_diff_resamples_whole_clips():
+    rng = np.random.default_rng(0)
+    clip = np.repeat(np.arange(20), 24)
+    base = rng.gamma(2.0, 0.1, clip.shape)
+    # B worse by 0.5 m on every clip: the interval excludes 0 and holds the true difference.
+    worse = metrics.clip_bootstrap_diff(base, base + 0.5, clip, num=500)
+    assert worse["clips"] == 20 and worse["diff"] == pytest.approx(-0.5)
+    assert worse["lo"] <= -0.5 <= worse["hi"] < 0
+    # B far worse on one clip only: the split mean says B is worse, the interval holds 0.
+    one = base + np.where(clip == 3, 8.0, 0.0)
+    lucky = metrics.clip_bootstrap_diff(base, one, clip, num=500)
+    assert lucky["diff"] == pytest.approx(-8.0 / 20) and lucky["lo"] < lucky["diff"] < lucky["hi"] == 0.0
+    with pytest.raises(ValueError, match="must all be"):
+        metrics.clip_bootstrap_diff(base, base[:-1], clip)
