@@ -125,7 +125,7 @@ def steady_state_articulation(v: jax.Array, yaw_rate: jax.Array, geom: HitchGeom
     return jnp.where(jnp.abs(arg) <= 1.0, jnp.arctan(M * k) + jnp.arcsin(jnp.clip(arg, -1.0, 1.0)), jnp.nan)
 
 
-def fit_start_shrink(beta_ss: jax.Array, beta0: jax.Array) -> float:
+def fit_start_shrink(beta_ss: np.ndarray, beta0: np.ndarray) -> float:
     """The factor ``k`` of the start guess ``beta0 ~ k * beta_ss`` by least squares over clips.
 
     ``beta_ss (N,)``: the steady-state articulation of each clip's first odometry sample
