@@ -8,7 +8,9 @@
 Rows: Static Calibration (one shot per trailer type, straightest train frame), the paper's
 GNSS-IMU Kalman filter, the GNSS-IMU estimator with the hitch constraint, hitch kinematics from
 odometry with and without GNSS-bearing correction and with no GNSS at all (started at the share of
-the first odometry sample's steady state fitted on the training split), COLMAP (``--colmap``, needs pycolmap) and any
+the first odometry sample's steady state fitted on the training split), the same GNSS-free
+kinematics started where the trailer cameras' yaw puts it (``--trailer-vo``: a vision-only
+calibrator without learning, :mod:`dcap_jax.baselines.trailer_vo`), COLMAP (``--colmap``, needs pycolmap) and any
 normalized-scale method given as a pose file (``--normalized NAME=FILE.npz``, format in
 :mod:`dcap_jax.baselines.runner`) after the appendix's per-frame scale alignment, then one row per
 ``--run`` folder (default: the four ablation runs under runs/; a missing folder is skipped with a
@@ -110,8 +112,12 @@ def dcap_outputs(run_dir: str, split: runner.Split, step: int | str = "latest",
 
 
 def collect(data: str, split: str = "val", runs: list[str] | None = None, normalized: dict[str, str] | None = None,
-            colmap: bool = False, colmap_window: int = 5) -> dict:
+            colmap: bool = False, colmap_window: int = 5, trailer_vo_cache: str | None = None) -> dict:
     """Every method's predictions on ``split``.
+
+    ``trailer_vo_cache``: a folder; when given, the ``runner.KINEMATICS_VO`` row is added (the
+    trailer cameras' yaw increments of ``split`` and of the training split, which fits its prior
+    and noise, are kept there between runs).
 
     Returns ``{"split": Split, "pred": {name: (N, 4, 4)}, "valid": {name: (N,) bool}, "notes": [str]}``.
     """
@@ -127,6 +133,10 @@ def collect(data: str, split: str = "val", runs: list[str] | None = None, normal
         T, ok = runner.align_normalized(result.poses, val)
         pred["COLMAP"], valid["COLMAP"] = T, ok
         notes.append(result.summary())
+    if trailer_vo_cache is not None:
+        pred[runner.KINEMATICS_VO], note = trailer_vo_predictions(data, val, train, trailer_vo_cache)
+        valid[runner.KINEMATICS_VO] = np.ones(len(val.rows), bool)
+        notes.append(note)
     for name, path in (normalized or {}).items():
         T, ok = runner.align_normalized(runner.load_normalized_poses(path), val)
         pred[name], valid[name] = T, ok
@@ -141,6 +151,19 @@ def collect(data: str, split: str = "val", runs: list[str] | None = None, normal
             name = f"{name} [{run}]"
         pred[name], valid[name] = T, np.ones(len(val.rows), bool)
     return {"split": val, "pred": pred, "valid": valid, "notes": notes}
+
+
+def trailer_vo_predictions(data: str, split: runner.Split, train: runner.Split, cache: str) -> tuple[np.ndarray, str]:
+    """``runner.KINEMATICS_VO`` on ``split``: its predictions ``(N, 4, 4)`` and a note of what was fitted."""
+    rotations = runner.trailer_camera_rotations(data, "train")
+    stem = os.path.join(cache, Path(os.path.abspath(data)).name)
+    increments = runner.trailer_vo_increments(train, rotations, cache=f"{stem}_train.npz")
+    fit = runner.fit_trailer_vo(train, increments)
+    increments.update(runner.trailer_vo_increments(split, rotations, cache=f"{stem}_{split.name}.npz"))
+    note = (f"{runner.KINEMATICS_VO}: images of the three trailer cameras and the tractor's odometry, no GNSS; "
+            f"fitted on the training split: start prior {fit.shrink:.3f} x the steady state, spread "
+            f"{fit.prior_std:.3f} rad; yaw-increment noise {fit.meas_std * 1e3:.2f} mrad per frame (robust)")
+    return runner.trailer_vo_baseline(split, increments, fit), note
 
 
 def summaries(result: dict) -> dict[str, dict]:
@@ -243,6 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--normalized", action="append", default=[], help="NAME=FILE.npz normalized-scale poses (repeat)")
     p.add_argument("--colmap", action="store_true", help="run COLMAP (pycolmap) on windows of the split")
     p.add_argument("--colmap-window", type=int, default=5, help="frames per COLMAP window (x 6 cameras)")
+    p.add_argument("--trailer-vo", action="store_true",
+                   help=f"add the {runner.KINEMATICS_VO!r} row (OpenCV on the trailer cameras, minutes per split)")
+    p.add_argument("--trailer-vo-cache", default="runs/trailer_vo",
+                   help="folder keeping the trailer cameras' yaw increments between runs")
     p.add_argument("--record", help="results file (docs/results.json) to write this table into")
     p.add_argument("--table-id", dest="table_id", help="id of the table in --record (default: pose_<data>_<split>)")
     p.add_argument("--date", default=None, help="date stamped on the --record table (default: today, UTC)")
@@ -257,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         normalized = _named_paths(args.normalized)
     except ValueError as e:
         p.error(str(e))
-    result = collect(args.data, args.split, args.run, normalized, args.colmap, args.colmap_window)
+    result = collect(args.data, args.split, args.run, normalized, args.colmap, args.colmap_window,
+                     args.trailer_vo_cache if args.trailer_vo else None)
     result["notes"] += args.note
     paths = write_outputs(args.out, result)
     if args.record:

@@ -273,3 +273,40 @@ def hitch_kinematics_corrected(speed: jax.Array, yaw_rate: jax.Array, beta_meas:
                                                 beta_meas[1:], meas_std[1:]))
     return jnp.concatenate([beta0[None], rest])
 
+
+
+START_GRID = np.linspace(-1.5, 1.5, 3001)
+"""Candidate start articulations of :func:`start_from_trailer_yaw` (rad, 1 mrad apart)."""
+
+
+def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: jax.Array, geom: HitchGeometry,
+                           prior_mean: jax.Array | float, prior_std: float | jax.Array,
+                           meas_std: float | jax.Array, dt: float = 0.1, huber: float = 3.0,
+                           grid: np.ndarray = START_GRID) -> tuple[jax.Array, jax.Array]:
+    """Online articulation from odometry and the trailer's measured yaw increments.
+
+    ``speed (T,)``, ``yaw_rate (T,)``: the tractor's odometry; ``dyaw_trailer (T - 1,)``: the
+    trailer's yaw change from frame t to t + 1 (:mod:`dcap_jax.baselines.trailer_vo`; NaN where
+    none was measured). For every candidate start ``b`` of ``grid`` the hitch model gives the
+    articulation ``beta(t; b)`` (:func:`hitch_kinematics`) and so the trailer's yaw change
+    ``dyaw_tractor(t) - (beta(t + 1; b) - beta(t; b))``, the tractor's from its gyro (trapezoid).
+    The start at frame t minimizes, over the increments up to t, the Huber loss (``huber`` in units
+    of ``meas_std``) of the misfit plus a Gaussian prior ``N(prior_mean, prior_std^2)`` (e.g.
+    :func:`steady_state_start`); the articulation at t is ``beta(t; start_t)``. Causal: frame t
+    reads nothing later, as a streaming calibrator must. Returns ``(beta (T,), start (T,))``. Pure
+    and jit-able (``dt``, ``grid`` static).
+    """
+    if speed.shape != yaw_rate.shape or speed.ndim != 1 or dyaw_trailer.shape != (speed.shape[0] - 1,):
+        raise ValueError(f"start_from_trailer_yaw: speed, yaw_rate (T,) and dyaw_trailer (T - 1,) required, got "
+                         f"{speed.shape}, {yaw_rate.shape} and {dyaw_trailer.shape}")
+    starts = jnp.asarray(grid, speed.dtype)
+    betas = jax.vmap(lambda b: hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=b))(starts)  # (G, T)
+    dyaw_tractor = 0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt
+    r = (dyaw_trailer[None] - (dyaw_tractor[None] - jnp.diff(betas, axis=1))) / meas_std  # (G, T - 1)
+    a = jnp.abs(r)
+    loss = jnp.where(a <= huber, 0.5 * r**2, huber * (a - 0.5 * huber))
+    loss = jnp.where(jnp.isfinite(dyaw_trailer)[None], loss, 0.0)
+    prior = 0.5 * ((starts - prior_mean) / prior_std) ** 2
+    cost = prior[:, None] + jnp.concatenate([jnp.zeros_like(loss[:, :1]), jnp.cumsum(loss, axis=1)], axis=1)
+    best = jnp.argmin(cost, axis=0)  # (T,)
+    return jnp.take_along_axis(betas, best[None], axis=0)[0], starts[best]

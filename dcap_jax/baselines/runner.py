@@ -52,6 +52,8 @@ KINEMATICS = "Hitch kinematics (odometry)"
 KINEMATICS_GNSS = "Hitch kinematics + GNSS bearing"
 KINEMATICS_IDEAL = "Hitch kinematics (noise-free odometry)"
 KINEMATICS_NO_GNSS = "Hitch kinematics (odometry, no GNSS)"
+KINEMATICS_VO = "Hitch kinematics + trailer-camera yaw (vision, no GNSS)"
+"""Row of :func:`trailer_vo_baseline`: it reads images, so it is not one of :data:`BASELINES`."""
 BASELINES = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_NO_GNSS, KINEMATICS_GNSS)
 """Row names of :func:`image_free_baselines`, in table order."""
 TABLE_ROWS = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_NO_GNSS, KINEMATICS_IDEAL, KINEMATICS_GNSS)
@@ -533,3 +535,130 @@ def align_normalized(poses: dict[str, np.ndarray], split: Split,
     valid = have & ok
     T_out = np.where(valid[:, None, None], aligned[:, 0], np.eye(4))
     return T_out, valid
+
+
+# ------------------------------------------------------------------------------------------------
+# Vision without learning: the trailer's cameras' yaw increments pin the clip's start articulation
+
+
+@dataclasses.dataclass(frozen=True)
+class TrailerVOFit:
+    """What :func:`trailer_vo_baseline` fits on the training clips: the start prior (``shrink`` times
+    the steady state, with the spread of the true starts around it) and the spread of the measured
+    yaw increments around those the hitch model gives from the true start."""
+
+    shrink: float
+    prior_std: float  # rad
+    meas_std: float  # rad per frame
+
+
+def trailer_camera_rotations(root: str, split: str = "train") -> dict[str, np.ndarray]:
+    """``{trailer type: R_trailer_cam (3, 3, 3)}``: the rotation of each trailer camera
+    (``rig.TRAILER_CAMS`` order) in the trailer frame, measured on the first frame of the first
+    scene of ``split`` of that type, as a workshop measures the mounts once."""
+    from dcap_jax import data
+    from dcap_jax.stt4at import rig
+
+    index, tables, tokens_of, trailer_type = _read_export(root)
+    trailer_of = {r["sample_token"]: r for r in tables["trailer_pose"]}
+    out: dict[str, np.ndarray] = {}
+    for name in data.split_scenes(root, split):
+        tt = trailer_type(name)
+        if tt in out:
+            continue
+        row = int(np.flatnonzero(index.scene_index == index.scene_names.index(name))[0])
+        T_tractor_trailer = np.linalg.solve(index.T_global_tractor[row], _pose(trailer_of[tokens_of(name)[0]]))
+        out[tt] = np.stack([np.linalg.solve(T_tractor_trailer, index.T_tractor_cam[row, c])[:3, :3]
+                            for c in rig.TRAILER_CAMS])
+    if not out:
+        raise ValueError(f"{root}: split {split!r} has no scenes to measure the trailer cameras on")
+    return out
+
+
+def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=None,
+                          cache: str | None = None) -> dict[str, np.ndarray]:
+    """``{scene: (3, T - 1)}``: each trailer camera's yaw increments (:mod:`trailer_vo`) per scene.
+
+    ``rotations``: :func:`trailer_camera_rotations` of the training split (the nearest trailer type
+    stands in for one it lacks). ``cache``: an ``.npz`` that keeps the increments between runs (a
+    few seconds of OpenCV per scene); it is read when it holds every scene of ``split`` and was
+    written with the same ``cfg``, and rewritten (temporary file, then rename) otherwise.
+    """
+    import os
+
+    from dcap_jax.baselines import trailer_vo
+    from dcap_jax.stt4at import rig
+
+    cfg = cfg or trailer_vo.VOConfig()
+    key = repr(cfg)
+    have: dict[str, np.ndarray] = {}
+    if cache and os.path.isfile(cache):
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["config"]) == key:
+                have = {k: z[k] for k in z.files if k != "config"}
+    out = {}
+    for s in split.scenes:
+        if s.name in have:
+            out[s.name] = have[s.name]
+            continue
+        cams = list(rig.TRAILER_CAMS)
+        R = rotations.get(s.trailer_type)
+        if R is None:
+            R = rotations[nearest_trailer_type(s.trailer_type, rotations)]
+        out[s.name] = trailer_vo.scene_camera_increments(split.index.image_paths[s.rows][:, cams],
+                                                         split.index.K[s.rows[0]][cams], R, cfg)
+    if cache and set(out) - set(have):
+        os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
+        tmp = f"{cache}.tmp.npz"
+        np.savez(tmp, config=np.asarray(key), **{**have, **out})
+        os.replace(tmp, cache)
+    return out
+
+
+_vo_jit = jax.jit(hitch.start_from_trailer_yaw, static_argnames=("dt", "grid"))
+
+
+def _vo_inputs(s: SceneData, per_camera: np.ndarray):
+    from dcap_jax.baselines import trailer_vo
+
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return f32(s.speed), f32(s.yaw_rate), f32(trailer_vo.trailer_yaw_increments(per_camera))
+
+
+def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVOFit:
+    """:class:`TrailerVOFit` from the training clips: the least-squares start share
+    (:func:`fit_start_shrink`), the RMS of the true starts about it, and a robust spread (1.4826 x
+    the median absolute deviation) of the measured increments about those of the true start."""
+    shrink = fit_start_shrink(train)
+    prior_res, meas_res = [], []
+    for s in train.scenes:
+        v, w, dyaw = _vo_inputs(s, increments[s.name])
+        prior_res.append(s.articulation[0] - float(hitch.steady_state_start(v[0], w[0], s.geometry, shrink)))
+        beta = np.asarray(hitch.hitch_kinematics(v, w, s.geometry, dt=s.dt, beta0=jnp.float32(s.articulation[0])))
+        w_ = np.asarray(w)
+        pred = 0.5 * (w_[1:] + w_[:-1]) * s.dt - np.diff(beta)
+        meas_res.append(np.asarray(dyaw) - pred)
+    r = np.concatenate(meas_res)
+    r = r[np.isfinite(r)]
+    if not len(r):
+        raise ValueError(f"{train.root}: no trailer-camera yaw increment was measured on the training split")
+    meas_std = float(1.4826 * np.median(np.abs(r - np.median(r))))
+    return TrailerVOFit(shrink=shrink, prior_std=float(np.sqrt(np.mean(np.square(prior_res)))),
+                        meas_std=max(meas_std, 1e-4))
+
+
+def trailer_vo_baseline(split: Split, increments: dict[str, np.ndarray], fit: TrailerVOFit) -> np.ndarray:
+    """``KINEMATICS_VO`` on every scene of ``split``: ``(N, 4, 4)`` in the split's frame order.
+
+    GNSS-free: the hitch model integrated from the odometry, online from the start that best
+    explains the trailer cameras' yaw increments so far (:func:`hitch.start_from_trailer_yaw`,
+    the prior and noise of ``fit`` from the training clips).
+    """
+    out = []
+    for s in split.scenes:
+        v, w, dyaw = _vo_inputs(s, increments[s.name])
+        prior = hitch.steady_state_start(v[0], w[0], s.geometry, fit.shrink)
+        beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std), jnp.float32(fit.meas_std),
+                          dt=s.dt)
+        out.append(np.asarray(hitch.front_rear_from_articulation(beta, s.geometry), np.float64))
+    return np.concatenate(out)

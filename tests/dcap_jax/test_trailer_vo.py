@@ -1,0 +1,112 @@
+"""The trailer cameras' yaw (two-view geometry) and the start articulation it implies."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcap_jax.baselines import hitch, trailer_vo
+
+K = np.array([[78.4, 0.0, 112.0], [0.0, 78.4, 64.0], [0.0, 0.0, 1.0]])
+# A camera looking back from a trailer (x forward, y left, z up): its optical axis is the trailer's -x,
+# its image right the trailer's left (+y), its image down the trailer's -z.
+R_TRAILER_BACK = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def _views(yaw: float, forward: float, seed: int = 0, n: int = 300):
+    """Keypoints of one scene seen by the rear camera before and after the trailer moves
+    ``forward`` m and turns ``yaw`` rad (left, about its z axis); descriptors identify points."""
+    rng = np.random.default_rng(seed)
+    # Points behind the trailer, 5-60 m away, spread across the view.
+    pts_t = np.c_[-rng.uniform(5, 60, n), rng.uniform(-25, 25, n), rng.uniform(-1.5, 8, n)]
+    R_move = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    T_b = np.eye(4)
+    T_b[:3, :3], T_b[:3, 3] = R_move, [forward, 0.0, 0.0]  # trailer pose b in trailer frame a
+
+    def project(T_trailer_pose):
+        T_cam = T_trailer_pose.copy()
+        T_cam[:3, :3] = T_trailer_pose[:3, :3] @ R_TRAILER_BACK
+        p = (np.c_[pts_t, np.ones(n)] @ np.linalg.inv(T_cam).T)[:, :3]
+        uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+        ok = (p[:, 2] > 0.5) & (uv[:, 0] > 0) & (uv[:, 0] < 224) & (uv[:, 1] > 0) & (uv[:, 1] < 128)
+        return uv, ok
+
+    uv_a, ok_a = project(np.eye(4))
+    uv_b, ok_b = project(T_b)
+    ok = ok_a & ok_b
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    noise = rng.normal(scale=0.05, size=uv_b.shape)
+    return (uv_a[ok], desc[ok]), (uv_b[ok] + noise[ok], desc[ok])
+
+
+@pytest.mark.parametrize("yaw", [0.02, -0.015, 0.0])
+def test_relative_rotation_recovers_the_trailer_yaw(yaw):
+    """Oracle: a known trailer motion projected through the pinhole model; the sign convention
+    (left turn = positive yaw about z up) must come out of the camera-frame rotation."""
+    a, b = _views(yaw, forward=0.6)
+    rv, n = trailer_vo.relative_rotation(a, b, K)
+    assert n >= trailer_vo.VOConfig().min_matches
+    assert (R_TRAILER_BACK @ rv)[2] == pytest.approx(yaw, abs=1e-3)
+
+
+def test_relative_rotation_fails_softly_without_matches():
+    a, _ = _views(0.01, 0.5)
+    rv, n = trailer_vo.relative_rotation(a, (a[0][:3], a[1][:3]), K)
+    assert n == 0 and np.isnan(rv).all()
+
+
+def test_trailer_yaw_increments_take_the_median_of_the_cameras_that_measured():
+    per = np.array([[0.01, np.nan, 0.03, np.nan], [0.02, 0.5, 0.01, np.nan], [0.03, 0.1, np.nan, np.nan]])
+    np.testing.assert_allclose(trailer_vo.trailer_yaw_increments(per), [0.02, 0.3, 0.02, np.nan])
+    with pytest.raises(ValueError, match=r"\(C, T - 1\)"):
+        trailer_vo.trailer_yaw_increments(np.zeros(3))
+
+
+def test_keypoints_of_a_textured_image_and_bad_input():
+    rng = np.random.default_rng(0)
+    image = (rng.uniform(size=(128, 224)) * 255).astype(np.uint8)
+    pts, desc = trailer_vo.keypoints(image)
+    assert len(pts) > 50 and desc.shape == (len(pts), 128)
+    assert pts[:, 0].max() < 224 and pts[:, 1].max() < 128  # in the original image's pixels
+    with pytest.raises(ValueError, match="grayscale"):
+        trailer_vo.keypoints(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="ratio"):
+        trailer_vo.VOConfig(ratio=1.5).validate()
+
+
+GEOM = hitch.HitchGeometry(hitch_in_tractor=jnp.array([0.3, 0.0, 1.2]), kingpin_in_trailer=jnp.array([12.3, 0.0, 1.2]),
+                           T_tractor_front=jnp.eye(4), T_trailer_rear=jnp.eye(4), T_tractor_gnss=jnp.eye(4),
+                           T_trailer_gnss=jnp.eye(4))
+
+
+def _clip(beta0=0.3, T=24):
+    v = jnp.linspace(4.0, 6.0, T)
+    w = jnp.full(T, 0.12)
+    beta = hitch.hitch_kinematics(v, w, GEOM, beta0=beta0)
+    dyaw = 0.5 * (w[1:] + w[:-1]) * 0.1 - jnp.diff(beta)
+    return v, w, dyaw, beta
+
+
+def test_start_from_trailer_yaw_finds_the_start_online():
+    v, w, dyaw, beta = _clip(0.3)
+    est, start = hitch.start_from_trailer_yaw(v, w, dyaw, GEOM, prior_mean=0.0, prior_std=0.3, meas_std=0.002)
+    assert float(start[0]) == pytest.approx(0.0, abs=1e-3)  # frame 0 knows only the prior
+    assert float(start[-1]) == pytest.approx(0.3, abs=2e-3)
+    np.testing.assert_allclose(est[5:], beta[5:], atol=5e-3)
+    # Causal: what frame t outputs does not change when later measurements do.
+    later = dyaw.at[12:].set(-0.05)
+    est2, _ = hitch.start_from_trailer_yaw(v, w, later, GEOM, 0.0, 0.3, 0.002)
+    np.testing.assert_array_equal(est2[:13], est[:13])
+
+
+def test_start_from_trailer_yaw_holds_the_prior_without_measurements():
+    v, w, dyaw, _ = _clip(0.3)
+    gaps = jnp.full_like(dyaw, jnp.nan)
+    _, start = hitch.start_from_trailer_yaw(v, w, gaps, GEOM, prior_mean=0.1, prior_std=0.3, meas_std=0.002)
+    np.testing.assert_allclose(start, 0.1, atol=1e-3)
+    # A gross outlier costs linearly under the Huber loss: it moves the start far less than squares.
+    bad = dyaw.at[3].set(0.2)
+    _, s_huber = hitch.start_from_trailer_yaw(v, w, bad, GEOM, 0.0, 0.3, 0.002)
+    _, s_square = hitch.start_from_trailer_yaw(v, w, bad, GEOM, 0.0, 0.3, 0.002, huber=1e6)
+    assert abs(float(s_huber[-1]) - 0.3) < 0.5 * abs(float(s_square[-1]) - 0.3)
+    with pytest.raises(ValueError, match=r"dyaw_trailer \(T - 1,\)"):
+        hitch.start_from_trailer_yaw(v, w, dyaw[:-1], GEOM, 0.0, 0.3, 0.002)
