@@ -12,11 +12,12 @@ trailer yaw increments pin down its start (:func:`dcap_jax.baselines.hitch.start
 Here the increments come from two-view geometry of consecutive frames of each trailer camera,
 with OpenCV (the field's tool for it): SIFT matches, the essential matrix by USAC (RANSAC with
 local optimization: on exact synthetic correspondences it finds the yaw to 0.3 mrad, where the
-classic 5-point RANSAC without refinement is off by 2 mrad) and ``recoverPose``. The camera's rotation is brought into the trailer frame through the camera's
-rigid mount (measured on training scenes), and its vertical component is the trailer's yaw
-increment. The essential matrix separates rotation from translation; a whole-image shift (phase
-correlation) does not, and behind a moving trailer the receding scene shifts one-sided content by
-pixels per frame, more than the rotation of a gentle curve.
+classic 5-point RANSAC without refinement is off by 2 mrad) and ``recoverPose``. The camera's
+rotation is brought into the trailer frame through the camera's rigid mount (measured on training
+scenes), and its vertical component is the trailer's yaw increment. The essential matrix
+separates rotation from translation; a whole-image shift (phase correlation) does not, and behind
+a moving trailer the receding scene shifts one-sided content by pixels per frame, more than the
+rotation of a gentle curve.
 
 Per frame the median over the trailer's cameras is kept: one camera staring at a blank wall or
 misled by the trailer's own shadow is outvoted by the other two.
@@ -98,12 +99,13 @@ def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig(
     frame (OpenCV axes), and the number of inlier matches; NaNs and 0 when the two views do not
     match well enough. ``feats_*``: :func:`keypoints` of each view; ``K (3, 3)``.
 
-    Its known weakness: between the frames of a slow trailer (under about 6 m/s) the baseline is
-    short and the motion nearly a pure rotation, where the essential matrix degenerates; it then
-    finds 0.6-0.9 of the true yaw (training clips), and the start fit inherits the shortfall. A
-    rotation-only model (2-point RANSAC on the far field) for the camera looking back along the
-    motion recovered the yaw of those clips but locked onto the trailer's own shadow on others:
-    on the validation split it was worse in all (0.159 m against 0.129 m), so it is not used.
+    Its known weakness: on slow, sharp turns (under about 6 m/s, a U-turn or a single turn) the
+    median of the three cameras finds only 0.7-0.8 of the trailer's true yaw per frame (training
+    clips, 2026-12-22), and the start fit inherits the shortfall. The cause was not found: it is
+    not the refinement (USAC against the classic RANSAC: both short), not matches that stay still
+    in the image (the trailer's own shadow; dropping those under 1 px of flow changed nothing), and
+    a rotation-only model for the camera looking back along the motion recovered those clips but
+    locked onto the shadow on others (0.159 m against 0.129 m on validation, with RANSAC).
     """
     _require_cv2()
     fail = np.full(3, np.nan), 0
