@@ -35,7 +35,9 @@ and the two evaluations); then (static calibration per trailer type from the tra
     | dCAP (..., hitch head, kinematic prior) | 0.550 | 0.496 | 0.047 | 0.169 | 0.048 |
 
 (the rows are printed as "dCAP (w/ CCA, w/ CTA, hitch head, kinematic prior)"). Two runs on this
-machine on 2026-12-20 printed these figures exactly; the fresh clone of 2026-12-16 printed 0.245 /
+machine on 2026-12-20 printed these figures exactly; on 2026-12-22, with the same package versions
+and data/default generated again (the same static rows), it printed 0.248 / 0.023 (val) and 0.582 /
+0.049 (test), training 3.3 min; the fresh clone of 2026-12-16 printed 0.245 /
 0.024 (val) and 0.538 / 0.046 (test), from a venv built that day (the cause of the difference was
 not traced). Three seeds averaged, with a clip's first frame from the prior (``python -m
 experiments.eval --ensemble ... --cold-start prior``): val 0.229 m, test 0.480 m / 0.037 rad
