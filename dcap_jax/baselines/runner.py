@@ -625,10 +625,15 @@ def _vo_inputs(s: SceneData, per_camera: np.ndarray):
     return f32(s.speed), f32(s.yaw_rate), f32(trailer_vo.trailer_yaw_increments(per_camera))
 
 
+MIN_PRIOR_STD = 0.01  # rad
+MIN_MEAS_STD = 1e-4  # rad per frame
+
+
 def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVOFit:
     """:class:`TrailerVOFit` from the training clips: the least-squares start share
     (:func:`fit_start_shrink`), the RMS of the true starts about it, and a robust spread (1.4826 x
-    the median absolute deviation) of the measured increments about those of the true start."""
+    the median absolute deviation) of the measured increments about those of the true start, each
+    at least :data:`MIN_PRIOR_STD` / :data:`MIN_MEAS_STD`."""
     shrink = fit_start_shrink(train)
     prior_res, meas_res = [], []
     for s in train.scenes:
@@ -643,8 +648,10 @@ def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVO
     if not len(r):
         raise ValueError(f"{train.root}: no trailer-camera yaw increment was measured on the training split")
     meas_std = float(1.4826 * np.median(np.abs(r - np.median(r))))
-    return TrailerVOFit(shrink=shrink, prior_std=float(np.sqrt(np.mean(np.square(prior_res)))),
-                        meas_std=max(meas_std, 1e-4))
+    # Floors: training clips whose starts the prior predicts exactly (or whose increments match the
+    # model exactly) would otherwise make the prior, or the cameras, count infinitely.
+    return TrailerVOFit(shrink=shrink, prior_std=max(float(np.sqrt(np.mean(np.square(prior_res)))), MIN_PRIOR_STD),
+                        meas_std=max(meas_std, MIN_MEAS_STD))
 
 
 def trailer_vo_baseline(split: Split, increments: dict[str, np.ndarray], fit: TrailerVOFit) -> np.ndarray:

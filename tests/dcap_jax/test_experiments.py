@@ -467,3 +467,65 @@ def test_compare_bootstraps_two_methods_of_a_predictions_file(tmp_path):
     assert out["rra_rad"]["diff"] == pytest.approx(0.0)
     with pytest.raises(ValueError, match="has no method"):
         compare.compare(str(path), "good", "dCAP")
+
+
+def _camera_yaw_claiming(split: runner.Split, offset: float) -> dict[str, np.ndarray]:
+    """Three cameras' yaw increments of a trailer that started ``offset`` rad away from the truth
+    (the hitch model on each scene's own odometry), one camera off by a gross error in one frame."""
+    out = {}
+    for s in split.scenes:
+        beta = np.asarray(hitch.hitch_kinematics(jnp.float32(s.speed), jnp.float32(s.yaw_rate), s.geometry, dt=s.dt,
+                                                 beta0=jnp.float32(s.articulation[0] + offset)))
+        d = 0.5 * (s.yaw_rate[1:] + s.yaw_rate[:-1]) * s.dt - np.diff(beta)
+        per = np.stack([d, d + 1e-4, d - 1e-4])
+        per[2, 3] = 0.5
+        out[s.name] = per
+    return out
+
+
+def test_trailer_vo_row_starts_where_the_trailer_cameras_put_it(export_root, splits, baseline_preds):
+    root, _ = export_root
+    train, val = splits
+    rotations = runner.trailer_camera_rotations(root)
+    assert set(rotations) == {"53ft"} and rotations["53ft"].shape == (3, 3, 3)
+    # CAM_BACK's mount agrees with the workshop geometry, measured the same way on training scenes.
+    np.testing.assert_allclose(rotations["53ft"][0], np.asarray(val.scenes[0].geometry.T_trailer_rear)[:3, :3],
+                               atol=1e-5)
+    fit = runner.fit_trailer_vo(train, _camera_yaw_claiming(train, 0.0))
+    assert fit.shrink == pytest.approx(runner.fit_start_shrink(train))
+    assert 0.0 < fit.meas_std < 1e-3  # the median outvotes the gross error
+    # Cameras that say the trailer started 0.2 rad off: the row follows them, the odometry-only row cannot.
+    offset = 0.2
+    T = runner.trailer_vo_baseline(val, _camera_yaw_claiming(val, offset), fit)
+    assert T.shape == (len(val.rows), 4, 4) and np.isfinite(T).all()
+    claimed = np.concatenate([np.asarray(hitch.front_rear_from_articulation(hitch.hitch_kinematics(
+        jnp.float32(s.speed), jnp.float32(s.yaw_rate), s.geometry, dt=s.dt,
+        beta0=jnp.float32(s.articulation[0] + offset)), s.geometry), np.float64) for s in val.scenes])
+    late = val.frame_index >= 8  # frame 0 knows only the prior; the evidence builds up over the clip
+    to_claim = metrics.pose_errors(T, claimed)["dT"][late]
+    free_to_claim = metrics.pose_errors(baseline_preds[runner.KINEMATICS_NO_GNSS], claimed)["dT"][late]
+    assert to_claim.mean() < 0.05 < free_to_claim.mean()
+
+
+def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypatch):
+    from dcap_jax.baselines import trailer_vo
+
+    _, val = splits
+    calls = []
+
+    def fake(paths, K, R, cfg):
+        calls.append(cfg)
+        return np.full((3, len(paths) - 1), float(len(calls)))
+
+    monkeypatch.setattr(trailer_vo, "scene_camera_increments", fake)
+    rotations = {"53ft": np.tile(np.eye(3), (3, 1, 1))}
+    cache = str(tmp_path / "vo" / "val.npz")
+    first = runner.trailer_vo_increments(val, rotations, cache=cache)
+    assert len(calls) == len(val.scenes) and os.path.isfile(cache)
+    again = runner.trailer_vo_increments(val, rotations, cache=cache)
+    assert len(calls) == len(val.scenes)  # read back, not measured again
+    for name in first:
+        np.testing.assert_array_equal(again[name], first[name])
+    other = runner.trailer_vo_increments(val, rotations, cfg=trailer_vo.VOConfig(method="ransac"), cache=cache)
+    assert len(calls) == 2 * len(val.scenes)  # another config measures again and replaces the cache
+    assert all(not np.array_equal(other[n], first[n]) for n in first)
