@@ -51,11 +51,14 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from articulated_sim import dataset, raster, render, viz
 from benchmarks import common
 from dcap_jax.stt4at import geometry
+
+# articulated_sim imported mujoco.mjx quietly; importing it here first printed mjx's "Failed to import
+# warp" lines (on the GPU machine, 2026-12-22).
+mjx = mujoco.mjx
 
 _YAWS = (0.0, 55.0, -55.0, 180.0, 125.0, -125.0)
 
