@@ -11,8 +11,9 @@ _CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("DCAP_JAX_CACHE", _CACHE)
 # Every program, however short its compile: the other worker and the spawned processes compile the
 # same small eager ops (4,670 of them under 0.3 s each, 180 s in all, in a profile of 2026-12-20).
-# Threshold 0 against JAX's 1 s: 9 min 53 s of pytest against 10 min 32 s, 1,159 s of CPU against
-# 1,233 s, one run each on an empty cache (2-core CPU, 2026-12-22).
+# Threshold 0 against JAX's 1 s, one run each on an empty cache (2-core CPU, 2026-12-22): 9 min 53 s
+# of pytest against 10 min 32 s, 1,159 s of CPU against 1,233 s; the fresh clone that followed
+# took 10 min 30 s, so the gain is within the run-to-run spread. Kept: a second run loads more.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402,F401
