@@ -171,5 +171,9 @@ def load_calibrator(run_dir: str, step: int | str = "best",
     """
     from dcap_jax.checkpoint import load_params
 
-    params, model_cfg, _, _ = load_params(run_dir, step)
+    params, model_cfg, cfg, _ = load_params(run_dir, step)
+    if cfg.data.kinematic_start != "zero":
+        raise ValueError(f"{run_dir} was trained with data.kinematic_start={cfg.data.kinematic_start!r}; the streaming "
+                         "calibrator carries the kinematic prior from zero only (score the run with "
+                         "python -m experiments.eval)")
     return DynamicCalibrator(model_cfg, params, geometry)

@@ -58,6 +58,10 @@ class DataConfig:
     # geometry; a scene of another type (validation, test) gets the nearest known type's geometry
     # and static calibration: a trailer type held out of training.
     trailer_types: tuple[str, ...] = ()
+    # Where the kinematic prior starts each clip: "zero" (what a vision-only calibrator knows) or
+    # "trailer_vo" (the trailer cameras' yaw, online: runner.trailer_vo_articulation; batch
+    # sources only, the streaming calibrator refuses it).
+    kinematic_start: str = "zero"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +116,8 @@ class TrainConfig:
              f"loss weights must be >= 0 and not both 0, got {self.loss}"),
             (self.data.ego_motion in EGO_MOTION_SOURCES,
              f"data.ego_motion must be one of {EGO_MOTION_SOURCES}, got {self.data.ego_motion!r}"),
+            (self.data.kinematic_start in ("zero", "trailer_vo"),
+             f"data.kinematic_start must be 'zero' or 'trailer_vo', got {self.data.kinematic_start!r}"),
             (self.loss.w_nll >= 0, f"loss.w_nll must be >= 0, got {self.loss.w_nll}"),
             ((self.loss.w_nll > 0) == bool(self.model.get("uncertainty", False)),
              "model.uncertainty=true and loss.w_nll > 0 go together (an untrained scale head, or an NLL "

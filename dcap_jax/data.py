@@ -170,7 +170,7 @@ class BenchmarkSource:
 
 def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool = False,
                 ego_motion: str = "poses", trailer_types: Sequence[str] = (),
-                known_types: Sequence[str] = ()) -> BenchmarkSource:
+                known_types: Sequence[str] = (), kinematic_start: str = "zero") -> BenchmarkSource:
     """The random-access source of ``split`` of the export at ``root`` (schema-checked on load).
 
     ``truck``: add the ``arms`` and ``kin`` fields (:func:`dcap_jax.truck_inputs.truck_inputs`), with
@@ -179,7 +179,8 @@ def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool 
     of these trailer types (empty: all), e.g. to train without one type and score it held out.
     ``ego_motion``: what CTA's ego motion and the kinematic prior are computed from, ``"poses"``
     (the export's true ego poses) or ``"odometry"`` (the tractor's noisy wheel speed and gyro, as
-    the hitch-kinematics baseline uses: :func:`reader.odometry_ego_motion`).
+    the hitch-kinematics baseline uses: :func:`reader.odometry_ego_motion`). ``kinematic_start``:
+    where the prior in ``kin`` starts each clip (:func:`dcap_jax.truck_inputs.truck_inputs`).
     """
     image_size = _check_image_size(image_size)
     if ego_motion not in reader.EGO_MOTION_SOURCES:
@@ -206,7 +207,7 @@ def make_source(root: str, split: str, image_size: tuple[int, int], truck: bool 
     if truck:
         from dcap_jax.truck_inputs import truck_inputs
 
-        extra = truck_inputs(root, index, known_types=known_types)
+        extra = truck_inputs(root, index, known_types=known_types, kinematic_start=kinematic_start)
     return BenchmarkSource(index, rows, image_size, extra)
 
 
@@ -337,6 +338,7 @@ class GrainSource:
         ego_motion: str = "poses",
         trailer_types: Sequence[str] = (),
         known_types: Sequence[str] = (),
+        kinematic_start: str = "zero",
     ):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -350,7 +352,7 @@ class GrainSource:
             raise ValueError(f"batch_size {batch_size} is not divisible by the {shard_count} processes")
         local = batch_size // shard_count
         self.source = make_source(root, split, tuple(image_size), truck, ego_motion, tuple(trailer_types),
-                                  tuple(known_types))
+                                  tuple(known_types), kinematic_start)
         ds = grain.MapDataset.source(self.source)
         if train:
             ds = ds.shuffle(seed=seed)
@@ -391,7 +393,8 @@ def benchmark_sources(cfg: TrainConfig, model_cfg: DCAPConfig) -> tuple[GrainSou
     """
     known = tuple(cfg.data.trailer_types)
     common = dict(image_size=model_cfg.image_size, worker_count=cfg.data.worker_count,
-                  truck=needs_arms(model_cfg), ego_motion=cfg.data.ego_motion, known_types=known)
+                  truck=needs_arms(model_cfg), ego_motion=cfg.data.ego_motion, known_types=known,
+                  kinematic_start=cfg.data.kinematic_start)
     train_src = GrainSource(cfg.data.root, cfg.data.train_split, cfg.batch_size, train=True, seed=cfg.seed,
                             shard_index=jax.process_index(), shard_count=jax.process_count(), trailer_types=known,
                             **common)

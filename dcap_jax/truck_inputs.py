@@ -19,15 +19,25 @@ import numpy as np
 
 from dcap_jax.baselines import hitch
 
+KINEMATIC_STARTS = ("zero", "trailer_vo")
 
-def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()) -> dict[str, np.ndarray]:
+
+def truck_inputs(root: str, index, geometry_split: str = "train", known_types=(),
+                 kinematic_start: str = "zero") -> dict[str, np.ndarray]:
     """``{"arms": (N, 2, 4, 4), "kin": (N, 2)}`` float32 for every frame of ``index`` (a FrameIndex).
 
     ``known_types`` (empty: all): measure only these trailer types; a scene of another type (one
     held out of training) gets the geometry of the known type nearest in nominal length
     (:func:`dcap_jax.baselines.runner.nearest_trailer_type`). Without it, raises ValueError naming a
     trailer type that no scene of ``geometry_split`` has.
+
+    ``kinematic_start="trailer_vo"``: ``kin``'s articulation is the trailer cameras' online
+    estimate instead (:func:`dcap_jax.baselines.runner.trailer_vo_articulation`, the hitch model
+    from the odometry and the start the cameras' yaw implies); the sensitivity stays that of the
+    ego motion.
     """
+    if kinematic_start not in KINEMATIC_STARTS:
+        raise ValueError(f"kinematic_start must be one of {KINEMATIC_STARTS}, got {kinematic_start!r}")
     import jax.numpy as jnp
 
     from dcap_jax.baselines import runner
@@ -53,4 +63,10 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
         arms[order] = np.asarray(hitch.lever_arms(g))
         ego = jnp.asarray(index.prev_ego_motion[order], jnp.float32)
         kin[order] = np.asarray(hitch.kinematic_prior(ego, g.hitch_offset, g.trailer_wheelbase))
+    if kinematic_start == "trailer_vo":
+        beta = runner.trailer_vo_articulation(root)
+        for si, name in enumerate(index.scene_names):
+            rows = np.flatnonzero(index.scene_index == si)
+            if rows.size:
+                kin[rows[np.argsort(index.frame_index[rows])], 0] = beta[name]
     return {"arms": arms, "kin": kin}

@@ -86,7 +86,8 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     known = tuple(cfg.data.trailer_types)
     source = data.GrainSource(cfg.data.root, split, cfg.batch_size, model_cfg.image_size, train=False,
                               truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion,
-                              trailer_types=tuple(trailer_types), known_types=() if measured_geometry else known)
+                              trailer_types=tuple(trailer_types), known_types=() if measured_geometry else known,
+                              kinematic_start=cfg.data.kinematic_start)
     data.check_cameras(source.source, model_cfg, cfg.data.root)
     pred = tr.predict_source(params, model_cfg, source, mesh, max_batches)
     members = [pred["T_pred"]]

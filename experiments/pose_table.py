@@ -92,7 +92,8 @@ def dcap_outputs(run_dir: str, split: runner.Split, step: int | str = "latest",
     mesh = tr.make_mesh()
     params = jax.device_put(params, NamedSharding(mesh, PartitionSpec()))
     source = data.GrainSource(split.root, split.name, cfg.batch_size, model_cfg.image_size, train=False,
-                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion)
+                              truck=dcap.needs_arms(model_cfg), ego_motion=cfg.data.ego_motion,
+                              kinematic_start=cfg.data.kinematic_start)
     names = np.asarray(source.source.scene_names, dtype=object)
     if camera_ok is not None:
         camera_ok = np.asarray(camera_ok, bool)
@@ -268,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--colmap-window", type=int, default=5, help="frames per COLMAP window (x 6 cameras)")
     p.add_argument("--trailer-vo", action="store_true",
                    help=f"add the {runner.KINEMATICS_VO!r} row (OpenCV on the trailer cameras, minutes per split)")
-    p.add_argument("--trailer-vo-cache", default="runs/trailer_vo",
+    p.add_argument("--trailer-vo-cache", default=runner.TRAILER_VO_CACHE,
                    help="folder keeping the trailer cameras' yaw increments between runs")
     p.add_argument("--record", help="results file (docs/results.json) to write this table into")
     p.add_argument("--table-id", dest="table_id", help="id of the table in --record (default: pose_<data>_<split>)")

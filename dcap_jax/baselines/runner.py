@@ -654,6 +654,36 @@ def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVO
                         meas_std=max(meas_std, MIN_MEAS_STD))
 
 
+TRAILER_VO_CACHE = "runs/trailer_vo"
+"""Where :func:`trailer_vo_articulation` and ``experiments.pose_table --trailer-vo`` keep the increments."""
+
+
+def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[str, np.ndarray]:
+    """``{scene: (T,)}``: the online articulation of :func:`trailer_vo_baseline` for every scene of
+    the export at ``root`` (train, val and test), fitted on its training split; the trailer cameras'
+    increments are measured once and kept under ``cache`` (``<export name>_<split>.npz``)."""
+    import os
+
+    from dcap_jax import data
+
+    train = load_split(root, "train")
+    rotations = trailer_camera_rotations(root, "train")
+    stem = os.path.join(cache, os.path.basename(os.path.abspath(root)))
+    splits = [train] + [load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s)]
+    increments: dict[str, np.ndarray] = {}
+    for sp in splits:
+        increments.update(trailer_vo_increments(sp, rotations, cache=f"{stem}_{sp.name}.npz"))
+    fit = fit_trailer_vo(train, increments)
+    return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in splits for s in sp.scenes}
+
+
+def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
+    v, w, dyaw = _vo_inputs(s, per_camera)
+    prior = hitch.steady_state_start(v[0], w[0], s.geometry, fit.shrink)
+    beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std), jnp.float32(fit.meas_std), dt=s.dt)
+    return np.asarray(beta, np.float64)
+
+
 def trailer_vo_baseline(split: Split, increments: dict[str, np.ndarray], fit: TrailerVOFit) -> np.ndarray:
     """``KINEMATICS_VO`` on every scene of ``split``: ``(N, 4, 4)`` in the split's frame order.
 
@@ -661,11 +691,6 @@ def trailer_vo_baseline(split: Split, increments: dict[str, np.ndarray], fit: Tr
     explains the trailer cameras' yaw increments so far (:func:`hitch.start_from_trailer_yaw`,
     the prior and noise of ``fit`` from the training clips).
     """
-    out = []
-    for s in split.scenes:
-        v, w, dyaw = _vo_inputs(s, increments[s.name])
-        prior = hitch.steady_state_start(v[0], w[0], s.geometry, fit.shrink)
-        beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std), jnp.float32(fit.meas_std),
-                          dt=s.dt)
-        out.append(np.asarray(hitch.front_rear_from_articulation(beta, s.geometry), np.float64))
-    return np.concatenate(out)
+    return np.concatenate([np.asarray(hitch.front_rear_from_articulation(
+        jnp.asarray(_trailer_vo_beta(s, increments[s.name], fit), jnp.float32), s.geometry), np.float64)
+        for s in split.scenes])

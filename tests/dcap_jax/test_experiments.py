@@ -529,3 +529,30 @@ def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypat
     other = runner.trailer_vo_increments(val, rotations, cfg=trailer_vo.VOConfig(method="ransac"), cache=cache)
     assert len(calls) == 2 * len(val.scenes)  # another config measures again and replaces the cache
     assert all(not np.array_equal(other[n], first[n]) for n in first)
+
+
+def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export_root, monkeypatch):
+    from dcap_jax import calibrator, configs, truck_inputs
+    from dcap_jax.stt4at import reader
+
+    root, _ = export_root
+    index = reader.load_frame_index(root)
+    zero = truck_inputs.truck_inputs(root, index)
+    # Each scene's claimed articulation, frame by frame: scene number + frame / 100.
+    claimed = {name: si + np.arange(int((index.scene_index == si).sum())) / 100.0
+               for si, name in enumerate(index.scene_names)}
+    monkeypatch.setattr(runner, "trailer_vo_articulation", lambda r: claimed if r == root else None)
+    vo = truck_inputs.truck_inputs(root, index, kinematic_start="trailer_vo")
+    np.testing.assert_allclose(vo["kin"][:, 0], index.scene_index + index.frame_index / 100.0, atol=1e-6)
+    np.testing.assert_array_equal(vo["kin"][:, 1], zero["kin"][:, 1])  # the sensitivity is the ego motion's
+    np.testing.assert_array_equal(vo["arms"], zero["arms"])
+    with pytest.raises(ValueError, match="kinematic_start"):
+        truck_inputs.truck_inputs(root, index, kinematic_start="gnss")
+    bad = configs.TrainConfig(data=configs.DataConfig(kinematic_start="gnss"))
+    with pytest.raises(ValueError, match="data.kinematic_start"):
+        bad.validate()
+    # The streaming calibrator carries its prior from zero: it refuses such a run by name.
+    cfg = configs.TrainConfig(data=configs.DataConfig(kinematic_start="trailer_vo"))
+    monkeypatch.setattr("dcap_jax.checkpoint.load_params", lambda run_dir, step: (None, None, cfg, None))
+    with pytest.raises(ValueError, match="kinematic_start='trailer_vo'.*experiments.eval"):
+        calibrator.load_calibrator("runs/some_run")
