@@ -12,7 +12,11 @@ place of the prior from zero. The rest is ``default``. Its increments are measur
 export into runs/trailer_vo (about 4 minutes for data/default on 2 cores); the streaming calibrator
 refuses such a run (its prior starts at zero), ``experiments.eval`` scores it.
 
-Expected: not yet measured (the first run of it is in flight on 2026-12-22).
+Expected on the 2-core CPU (2026-12-22): 1,728 training steps in about 2.7 min, then on val
+(`python -m experiments.eval --run runs/trailer_vo_prior --split val`) static 1.259 m / 0.103 rad,
+dCAP 0.241 m / 0.022 rad: no better than the default's 0.248 and far behind the 0.087 m of the
+trailer-camera row it is given (its U-turn 2.30 m). Not adopted; the test split was not scored
+(docs/results.md, ``pose_default_val_vo_prior``).
 """
 
 import dataclasses
