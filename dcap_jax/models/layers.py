@@ -55,7 +55,10 @@ class Attention(nn.Module):
         if self.qk_norm:
             q = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="q_norm")(q)
             k = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="k_norm")(k)
-        mask = None if key_mask is None else key_mask[:, None, None, :]
+        # The full (B, 1, T, S) mask, not a broadcastable (B, 1, 1, S) one: cuDNN's fused attention
+        # refuses the latter ("Bias must have same seq length as QKV, got 1 and 4692", H100, 2026-12-22).
+        mask = None if key_mask is None else jnp.broadcast_to(
+            key_mask[:, None, None, :], (key_mask.shape[0], 1, x_q.shape[1], x_kv.shape[1]))
         out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
         return nn.DenseGeneral(c, axis=(-2, -1), dtype=self.dtype, name="out")(out)
 
