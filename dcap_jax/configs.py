@@ -17,6 +17,7 @@ from dcap_jax.augment import AugmentConfig
 from dcap_jax.models import dcap
 from dcap_jax.stt4at import geometry as geo
 from dcap_jax.stt4at.reader import EGO_MOTION_SOURCES
+from dcap_jax.truck_inputs import KINEMATIC_STARTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,8 +117,8 @@ class TrainConfig:
              f"loss weights must be >= 0 and not both 0, got {self.loss}"),
             (self.data.ego_motion in EGO_MOTION_SOURCES,
              f"data.ego_motion must be one of {EGO_MOTION_SOURCES}, got {self.data.ego_motion!r}"),
-            (self.data.kinematic_start in ("zero", "trailer_vo"),
-             f"data.kinematic_start must be 'zero' or 'trailer_vo', got {self.data.kinematic_start!r}"),
+            (self.data.kinematic_start in KINEMATIC_STARTS,
+             f"data.kinematic_start must be one of {KINEMATIC_STARTS}, got {self.data.kinematic_start!r}"),
             (self.loss.w_nll >= 0, f"loss.w_nll must be >= 0, got {self.loss.w_nll}"),
             ((self.loss.w_nll > 0) == bool(self.model.get("uncertainty", False)),
              "model.uncertainty=true and loss.w_nll > 0 go together (an untrained scale head, or an NLL "

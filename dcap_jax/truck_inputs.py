@@ -47,6 +47,7 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
     if known_types:
         geoms = {t: g for t, g in geoms.items() if t in known_types}
         types = {n: runner.nearest_trailer_type(t, geoms) for n, t in types.items()}
+    beta_vo = runner.trailer_vo_articulation(root) if kinematic_start == "trailer_vo" else None
     n = len(index)
     arms = np.zeros((n, 2, 4, 4), np.float32)
     kin = np.zeros((n, 2), np.float32)
@@ -63,10 +64,6 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
         arms[order] = np.asarray(hitch.lever_arms(g))
         ego = jnp.asarray(index.prev_ego_motion[order], jnp.float32)
         kin[order] = np.asarray(hitch.kinematic_prior(ego, g.hitch_offset, g.trailer_wheelbase))
-    if kinematic_start == "trailer_vo":
-        beta = runner.trailer_vo_articulation(root)
-        for si, name in enumerate(index.scene_names):
-            rows = np.flatnonzero(index.scene_index == si)
-            if rows.size:
-                kin[rows[np.argsort(index.frame_index[rows])], 0] = beta[name]
+        if beta_vo is not None:
+            kin[order, 0] = beta_vo[name]
     return {"arms": arms, "kin": kin}

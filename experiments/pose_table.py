@@ -135,7 +135,7 @@ def collect(data: str, split: str = "val", runs: list[str] | None = None, normal
         pred["COLMAP"], valid["COLMAP"] = T, ok
         notes.append(result.summary())
     if trailer_vo_cache is not None:
-        pred[runner.KINEMATICS_VO], note = trailer_vo_predictions(data, val, train, trailer_vo_cache)
+        pred[runner.KINEMATICS_VO], note = trailer_vo_predictions(val, train, trailer_vo_cache)
         valid[runner.KINEMATICS_VO] = np.ones(len(val.rows), bool)
         notes.append(note)
     for name, path in (normalized or {}).items():
@@ -154,13 +154,9 @@ def collect(data: str, split: str = "val", runs: list[str] | None = None, normal
     return {"split": val, "pred": pred, "valid": valid, "notes": notes}
 
 
-def trailer_vo_predictions(data: str, split: runner.Split, train: runner.Split, cache: str) -> tuple[np.ndarray, str]:
+def trailer_vo_predictions(split: runner.Split, train: runner.Split, cache: str) -> tuple[np.ndarray, str]:
     """``runner.KINEMATICS_VO`` on ``split``: its predictions ``(N, 4, 4)`` and a note of what was fitted."""
-    rotations = runner.trailer_camera_rotations(data, "train")
-    stem = os.path.join(cache, Path(os.path.abspath(data)).name)
-    increments = runner.trailer_vo_increments(train, rotations, cache=f"{stem}_train.npz")
-    fit = runner.fit_trailer_vo(train, increments)
-    increments.update(runner.trailer_vo_increments(split, rotations, cache=f"{stem}_{split.name}.npz"))
+    increments, fit = runner.measure_trailer_vo(train, (split,), cache)
     note = (f"{runner.KINEMATICS_VO}: images of the three trailer cameras and the tractor's odometry, no GNSS; "
             f"fitted on the training split: start prior {fit.shrink:.3f} x the steady state, spread "
             f"{fit.prior_std:.3f} rad; yaw-increment noise {fit.meas_std * 1e3:.2f} mrad per frame (robust)")

@@ -275,6 +275,12 @@ def hitch_kinematics_corrected(speed: jax.Array, yaw_rate: jax.Array, beta_meas:
 
 
 
+def trailer_yaw_change(yaw_rate: jax.Array, beta: jax.Array, dt: float = 0.1) -> jax.Array:
+    """The trailer's yaw change from frame t to t + 1 given the articulation ``beta (..., T)``: the
+    tractor's (its gyro ``yaw_rate (T,)``, trapezoid) minus the articulation's. ``-> (..., T - 1)``."""
+    return 0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt - jnp.diff(beta, axis=-1)
+
+
 START_GRID = np.linspace(-1.5, 1.5, 3001)
 """Candidate start articulations of :func:`start_from_trailer_yaw` (rad, 1 mrad apart)."""
 
@@ -289,7 +295,7 @@ def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: 
     trailer's yaw change from frame t to t + 1 (:mod:`dcap_jax.baselines.trailer_vo`; NaN where
     none was measured). For every candidate start ``b`` of ``grid`` the hitch model gives the
     articulation ``beta(t; b)`` (:func:`hitch_kinematics`) and so the trailer's yaw change
-    ``dyaw_tractor(t) - (beta(t + 1; b) - beta(t; b))``, the tractor's from its gyro (trapezoid).
+    ``dyaw_tractor(t) - (beta(t + 1; b) - beta(t; b))`` (:func:`trailer_yaw_change`).
     The start at frame t minimizes, over the increments up to t, the Huber loss (``huber`` in units
     of ``meas_std``) of the misfit plus a Gaussian prior ``N(prior_mean, prior_std^2)`` (e.g.
     :func:`steady_state_start`); the articulation at t is ``beta(t; start_t)``. Causal: frame t
@@ -301,8 +307,7 @@ def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: 
                          f"{speed.shape}, {yaw_rate.shape} and {dyaw_trailer.shape}")
     starts = jnp.asarray(grid, speed.dtype)
     betas = jax.vmap(lambda b: hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=b))(starts)  # (G, T)
-    dyaw_tractor = 0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt
-    r = (dyaw_trailer[None] - (dyaw_tractor[None] - jnp.diff(betas, axis=1))) / meas_std  # (G, T - 1)
+    r = (dyaw_trailer[None] - trailer_yaw_change(yaw_rate, betas, dt)) / meas_std  # (G, T - 1)
     a = jnp.abs(r)
     loss = jnp.where(a <= huber, 0.5 * r**2, huber * (a - 0.5 * huber))
     loss = jnp.where(jnp.isfinite(dyaw_trailer)[None], loss, 0.0)

@@ -581,8 +581,8 @@ def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=No
 
     ``rotations``: :func:`trailer_camera_rotations` of the training split (the nearest trailer type
     stands in for one it lacks). ``cache``: an ``.npz`` that keeps the increments between runs (a
-    few seconds of OpenCV per scene); it is read when it holds every scene of ``split`` and was
-    written with the same ``cfg``, and rewritten (temporary file, then rename) otherwise.
+    few seconds of OpenCV per scene): scenes it holds, written with the same ``cfg``, are read back,
+    the others measured, and the file rewritten with all of them (temporary file, then rename).
     """
     import os
 
@@ -616,6 +616,7 @@ def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=No
 
 
 _vo_jit = jax.jit(hitch.start_from_trailer_yaw, static_argnames=("dt", "grid"))
+_kinematics_jit = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
 
 
 def _vo_inputs(s: SceneData, per_camera: np.ndarray):
@@ -639,10 +640,8 @@ def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVO
     for s in train.scenes:
         v, w, dyaw = _vo_inputs(s, increments[s.name])
         prior_res.append(s.articulation[0] - float(hitch.steady_state_start(v[0], w[0], s.geometry, shrink)))
-        beta = np.asarray(hitch.hitch_kinematics(v, w, s.geometry, dt=s.dt, beta0=jnp.float32(s.articulation[0])))
-        w_ = np.asarray(w)
-        pred = 0.5 * (w_[1:] + w_[:-1]) * s.dt - np.diff(beta)
-        meas_res.append(np.asarray(dyaw) - pred)
+        beta = _kinematics_jit(v, w, s.geometry, dt=s.dt, beta0=jnp.float32(s.articulation[0]))
+        meas_res.append(np.asarray(dyaw - hitch.trailer_yaw_change(w, beta, s.dt)))
     r = np.concatenate(meas_res)
     r = r[np.isfinite(r)]
     if not len(r):
@@ -658,23 +657,31 @@ TRAILER_VO_CACHE = "runs/trailer_vo"
 """Where :func:`trailer_vo_articulation` and ``experiments.pose_table --trailer-vo`` keep the increments."""
 
 
-def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[str, np.ndarray]:
-    """``{scene: (T,)}``: the online articulation of :func:`trailer_vo_baseline` for every scene of
-    the export at ``root`` (train, val and test), fitted on its training split; the trailer cameras'
-    increments are measured once and kept under ``cache`` (``<export name>_<split>.npz``)."""
+def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE
+                       ) -> tuple[dict[str, np.ndarray], TrailerVOFit]:
+    """The trailer cameras' increments of the scenes of ``train`` (a training split) and ``others``
+    (:func:`trailer_vo_increments`, kept under ``cache`` as ``<export name>_<split>.npz``), and
+    the :class:`TrailerVOFit` of ``train``: what :func:`trailer_vo_baseline` needs."""
     import os
 
+    rotations = trailer_camera_rotations(train.root, "train")
+    stem = os.path.join(cache, os.path.basename(os.path.abspath(train.root)))
+    increments: dict[str, np.ndarray] = {}
+    for sp in (train, *others):
+        increments.update(trailer_vo_increments(sp, rotations, cache=f"{stem}_{sp.name}.npz"))
+    return increments, fit_trailer_vo(train, increments)
+
+
+def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[str, np.ndarray]:
+    """``{scene: (T,)}``: the online articulation of :func:`trailer_vo_baseline` for every scene of
+    the export at ``root`` (train, val and test), fitted on its training split
+    (:func:`measure_trailer_vo`)."""
     from dcap_jax import data
 
     train = load_split(root, "train")
-    rotations = trailer_camera_rotations(root, "train")
-    stem = os.path.join(cache, os.path.basename(os.path.abspath(root)))
-    splits = [train] + [load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s)]
-    increments: dict[str, np.ndarray] = {}
-    for sp in splits:
-        increments.update(trailer_vo_increments(sp, rotations, cache=f"{stem}_{sp.name}.npz"))
-    fit = fit_trailer_vo(train, increments)
-    return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in splits for s in sp.scenes}
+    others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
+    increments, fit = measure_trailer_vo(train, others, cache)
+    return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
 
 
 def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:

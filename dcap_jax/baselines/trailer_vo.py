@@ -181,6 +181,5 @@ def scene_camera_increments(image_paths: np.ndarray, K: np.ndarray, R_body_cam: 
     def one(c):
         return camera_yaw_increments([read_gray(p) for p in image_paths[:, c]], K[c], R_body_cam[c], cfg)
 
-    n = workers or min(image_paths.shape[1], os.cpu_count() or 1)
-    with concurrent.futures.ThreadPoolExecutor(max_workers=n) as pool:
-        return np.stack(list(pool.map(one, range(image_paths.shape[1]))))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(C, os.cpu_count() or 1)) as pool:
+        return np.stack(list(pool.map(one, range(C))))
