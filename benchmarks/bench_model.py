@@ -5,14 +5,16 @@
 
 The paper reports 1.2 s per frame and 8.5-10 GB on an RTX A6000 (PyTorch, VGGT-1B + decoder).
 Prints the machine header and a markdown row (preset, dtype, parameters, compile s, median step
-ms, frames/s, peak device memory), then the same as one JSON line. Parameters are random: only
-shapes matter for time and memory.
+ms, frames/s, peak device memory), then the same as one JSON line, and its progress on stderr.
+Parameters are random (``common.random_params``, not the model's init): only shapes matter for
+time and memory.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 
 import jax
@@ -22,6 +24,8 @@ import numpy as np
 from benchmarks import common
 from dcap_jax.calibrator import calibrator_step, initial_state
 from dcap_jax.models.dcap import DCAP, example_inputs, get_config, param_counts
+
+log = logging.getLogger("bench_model")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,20 +38,38 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-matmul-rate", action="store_true", help="skip measuring the matrix rate")
     args = parser.parse_args(argv)
 
+    # Progress on stderr with the time since start, so a run cut off by a timeout shows how far it got.
+    logging.basicConfig(level=logging.INFO, format="%(relativeCreated)8.0f ms %(name)s: %(message)s",
+                        force=True)
     cfg = get_config(args.preset, dtype=args.dtype, attention_impl=args.attention, use_cta=not args.no_cta)
     counts = param_counts(cfg)
     images, ego, valid, _ = example_inputs(cfg, batch=1)
-    params = jax.jit(DCAP(cfg).init)(jax.random.key(0), images, ego, valid)
+    log.info("%s %s, %.1f M parameters: initialising on %s", args.preset, args.dtype,
+             sum(v for k, v in counts.items() if k != "trainable") / 1e6, jax.devices()[0])
+    abstract = jax.eval_shape(DCAP(cfg).init, jax.random.key(0), images, ego, valid)
+    params = jax.block_until_ready(common.random_params(abstract))
     state = initial_state(cfg)
     frame, ego_t = images[0, -1], ego[0, -1]
     mask = np.ones(cfg.num_cams, bool)
 
+    # One compile serves the FLOP count and the timing (calling the jitted function afterwards
+    # would compile the same step a second time: minutes for the full model).
+    log.info("parameters ready; lowering the streaming step")
     t0 = time.perf_counter()
-    jax.block_until_ready(calibrator_step(cfg, params, state, frame, ego_t, mask))
+    lowered = calibrator_step.lower(cfg, params, state, frame, ego_t, mask)
+    log.info("lowered in %.1f s; compiling", time.perf_counter() - t0)
+    step = lowered.compile()
+    jax.block_until_ready(step(params, state, frame, ego_t, mask))
     t_compile = time.perf_counter() - t0
-    flops = step_flops(cfg, params, state, frame, ego_t, mask)
-    rate = None if args.no_matmul_rate else matmul_rate(args.dtype)
-    timing = common.time_fn(calibrator_step, cfg, params, state, frame, ego_t, mask, repeats=args.repeats)
+    log.info("compiled and ran once: %.1f s", t_compile)
+    flops = step_flops(lowered, step)
+    rate = None
+    if not args.no_matmul_rate:
+        log.info("measuring the %s matmul rate", args.dtype)
+        rate = matmul_rate(args.dtype)
+    log.info("timing %d steps", args.repeats)
+    timing = common.time_fn(step, params, state, frame, ego_t, mask, repeats=args.repeats)
+    log.info("median step %.2f ms", 1e3 * timing["median"])
     peak = common.peak_memory_bytes()
 
     row = {
@@ -82,13 +104,24 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps(row))
 
 
-def step_flops(cfg, params, state, frame, ego_t, mask) -> float | None:
-    """FLOPs of one compiled streaming step from XLA's cost analysis (None where unavailable)."""
-    compiled = calibrator_step.lower(cfg, params, state, frame, ego_t, mask).compile()
-    cost = compiled.cost_analysis()
-    if isinstance(cost, list):  # older jax returns one dict per computation
-        cost = cost[0] if cost else {}
-    return float(cost["flops"]) if cost and "flops" in cost else None
+def step_flops(lowered, compiled) -> float | None:
+    """FLOPs of one streaming step from XLA's cost analysis (None where unavailable).
+
+    The lowered (unoptimized) program first: on the H100 the compiled full model counted 3,134
+    GFLOP with XLA's attention and 121 with cuDNN's, against 11,568 in the lowered program (what
+    the GPU compiler hands to libraries is apparently not counted). A fused cuDNN attention is a
+    custom call in either, uncounted: take the FLOPs from an ``--attention xla`` run.
+    """
+    for stage in (lowered, compiled):
+        try:
+            cost = stage.cost_analysis()
+        except Exception:  # a backend without a cost model
+            continue
+        if isinstance(cost, list):  # older jax returns one dict per computation
+            cost = cost[0] if cost else {}
+        if cost and "flops" in cost:
+            return float(cost["flops"])
+    return None
 
 
 def matmul_rate(dtype: str, n: int = 8192, repeats: int = 10) -> float:

@@ -10,16 +10,18 @@ for suite in "$@"; do
   case $suite in
     model)
       # cuDNN's fused attention accepts only some shapes and masks: fall back to XLA's so the full row exists.
-      timeout 150 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention cudnn; rc=$?
+      # bench_model logs each phase on stderr; the full model took 54 s on an H100 (2026-12-22).
+      timeout 240 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention cudnn; rc=$?
       if [ $rc -ne 0 ] && [ $rc -ne 124 ]; then
-        timeout 120 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention xla
+        timeout 200 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention xla
       fi
       timeout 60 python3 -m benchmarks.bench_model --preset tiny --no-matmul-rate ;;
     model-more)
-      timeout 100 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention xla --no-matmul-rate
+      timeout 200 python3 -m benchmarks.bench_model --preset full --dtype bfloat16 --attention xla --no-matmul-rate
       timeout 100 python3 -m benchmarks.bench_model --preset base --dtype bfloat16 --no-matmul-rate ;;
     physics) timeout 150 python3 -m benchmarks.bench_physics --sizes 1 4096 128 1024 16 --duration 10 --repeats 1 ;;
-    train) timeout 60 python3 -m benchmarks.bench_train; timeout 120 python3 -m benchmarks.bench_train --config gpu_full --steps 10 ;;
+    # gpu_full at batch 4 peaks at 38 GB but failed a 23.8 GiB allocation under the default 0.75 fraction.
+    train) timeout 60 python3 -m benchmarks.bench_train; XLA_PYTHON_CLIENT_MEM_FRACTION=.95 timeout 220 python3 -m benchmarks.bench_train --config gpu_full --steps 10 ;;
     render) timeout 100 python3 -m benchmarks.bench_render ;;
     lidar) timeout 60 python3 -m benchmarks.bench_lidar ;;
     *) echo "unknown suite $suite" ;;
