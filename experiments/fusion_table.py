@@ -14,6 +14,18 @@ camera-health weight (:func:`fusion.dcap_covariance_weight`, on its white part) 
 ``--dcap-inflation``; ``--dcap-error-fit`` (dCAP's predictions on the training split) adds its
 correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_error`).
 
+With ``--trailer-vo`` (the increments' cache folder, :func:`runner.measure_trailer_vo`) the trailer
+cameras' yaw increments (:mod:`dcap_jax.baselines.trailer_vo`) are fused as a measurement
+(``fuse(trailer_yaw=...)``, std ``meas_std`` of :func:`runner.fit_trailer_vo` on the clean
+training split) and four rows join: the learning-free ``runner.KINEMATICS_VO`` for comparison,
+the fused estimator from odometry + trailer cameras with both GNSS units ignored over the whole
+clip, the fused estimator from odometry + GNSS + trailer cameras, and with ``--dcap`` also the
+GNSS-out and all-sources rows with dCAP. The camera scenarios' increments are measured on the
+faulted copy's images (their own cache files); the other scenarios leave the images alone (hard
+links of the clean files), so they reuse the clean split's. Increments from a camera that
+:func:`fusion.camera_health` flags at either frame of the pair are dropped before the median over
+the trailer's cameras.
+
 The truck geometry and the static calibration come from the clean training split (a workshop
 measures the truck once; the faults are on the evaluated split only). The wheel speed is the
 export's ``gnss_imu.wheel_speed`` where it has one (the odometry-scale fault writes it).
@@ -52,6 +64,13 @@ FUSED_ALL = "Fused (odometry + GNSS + dCAP)"
 ROWS = (runner.STATIC, runner.GNSS_HITCH, runner.KINEMATICS, runner.KINEMATICS_GNSS, FUSED)
 GNSS_OUT = "GNSS out: odometry + dCAP"
 DCAP_ROWS = (DCAP, FUSED_ALL, GNSS_OUT)
+VO_OUT = "GNSS out: odometry + trailer cameras"
+FUSED_VO = "Fused (odometry + GNSS + trailer cameras)"
+VO_ROWS = (runner.KINEMATICS_VO, VO_OUT, FUSED_VO)
+DCAP_VO_OUT = "GNSS out: odometry + dCAP + trailer cameras"
+FUSED_ALL_VO = "Fused (odometry + GNSS + dCAP + trailer cameras)"
+DCAP_VO_ROWS = (DCAP_VO_OUT, FUSED_ALL_VO)
+ALL_ROWS = ROWS + DCAP_ROWS + VO_ROWS + DCAP_VO_ROWS
 log = logging.getLogger(__name__)
 
 
@@ -126,18 +145,69 @@ def camera_ok(sp: runner.Split) -> np.ndarray:
     return np.concatenate(out)
 
 
+def trailer_yaw_input(per_camera: np.ndarray, cam_ok: np.ndarray | None = None) -> np.ndarray:
+    """:func:`fusion.fuse`'s ``trailer_yaw (T,)`` from one scene's per-camera increments ``(3, T - 1)``
+    (``rig.TRAILER_CAMS`` order): the median over the trailer's cameras
+    (:func:`trailer_vo.trailer_yaw_increments`), NaN at frame 0. ``cam_ok (T, 6)``
+    (:func:`fusion.camera_health`): a camera's increment is dropped where it failed at either frame
+    of the pair (a frozen camera measures no rotation, a dark one matches noise)."""
+    from dcap_jax.baselines import trailer_vo
+
+    per_camera = np.array(per_camera, np.float64)
+    if cam_ok is not None:
+        ok = np.asarray(cam_ok, bool)[:, list(rig.TRAILER_CAMS)].T  # (3, T)
+        per_camera[~(ok[:, 1:] & ok[:, :-1])] = np.nan
+    return np.concatenate([[np.nan], trailer_vo.trailer_yaw_increments(per_camera)])
+
+
+def increment_diagnostics(sp: runner.Split, increments: dict, meas_std: float) -> dict[str, float]:
+    """How the trailer cameras' increments (median over cameras, no camera-health mask) compare with the truth:
+    the least-squares slope of measured on true, the median ratio where the trailer turns by more
+    than 10 mrad a frame, the residual RMS (mrad) and the share beyond 5 ``meas_std`` (the gate)."""
+    from dcap_jax.baselines import trailer_vo
+
+    meas, true = [], []
+    for s in sp.scenes:
+        T_g = sp.index.T_global_tractor[s.rows]
+        yaw = np.unwrap(np.arctan2(T_g[:, 1, 0], T_g[:, 0, 0]))
+        true.append(np.diff(yaw - np.asarray(s.articulation)))
+        meas.append(trailer_vo.trailer_yaw_increments(increments[s.name]))
+    m, t = np.concatenate(meas), np.concatenate(true)
+    ok = np.isfinite(m)
+    m, t = m[ok], t[ok]
+    turn = np.abs(t) > 0.01
+    r = m - t
+    return {"slope": float(m @ t / max(t @ t, 1e-12)),
+            "turn_ratio": float(np.median(m[turn] / t[turn])) if turn.any() else float("nan"),
+            "rms_mrad": float(1e3 * np.sqrt(np.mean(r**2))), "beyond_5sigma": float(np.mean(np.abs(r) > 5 * meas_std)),
+            "n": int(ok.sum())}
+
+
+def by_maneuver(pred: dict, gt: np.ndarray, maneuver: np.ndarray, rows) -> dict[str, dict[str, float]]:
+    """``{maneuver: {row: mean ΔT (m)}}`` for ``rows`` of ``pred``."""
+    err = {k: np.linalg.norm(pred[k][:, :3, 3] - gt[:, :3, 3], axis=-1) for k in rows if k in pred}
+    return {str(g): {k: float(e[maneuver == g].mean()) for k, e in err.items()} for g in np.unique(maneuver)}
+
+
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
-             cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0) -> tuple[dict, dict, dict]:
+             cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0,
+             vo: tuple | None = None) -> tuple[dict, dict, dict]:
     """``({row: (N, 4, 4)}, {row: (N,) valid}, fused diagnostics)`` over the split's scenes.
 
     ``dcap``: ``(T (N, 4, 4), cov (N, 6, 6))`` from :func:`load_dcap` adds the dCAP rows; its
     covariance is scaled by :func:`fusion.dcap_covariance_weight` of ``cam_ok (N, 6)`` and by
     ``dcap_inflation`` (dCAP's errors are correlated from frame to frame, which the filter's
     white-noise model does not know: a factor chosen on the val split, see ``--dcap-inflation``).
+    ``vo``: ``(increments {scene: (3, T - 1)}, runner.TrailerVOFit)`` of
+    :func:`runner.measure_trailer_vo` adds the trailer-camera rows (``noise.trailer_yaw`` is the
+    std the filter gives each increment).
     """
     rows = ROWS + (DCAP_ROWS if dcap is not None else ())
-    pred = {k: [] for k in rows}
-    diag = {"held": [], "rejected": [], "cov": [], "scale": [], "cov_dcap": [], "rejected_dcap": []}
+    if vo is not None:
+        rows += VO_ROWS + (DCAP_VO_ROWS if dcap is not None else ())
+    pred = {k: [] for k in rows if k != runner.KINEMATICS_VO}
+    diag = {"held": [], "rejected": [], "cov": [], "scale": [], "cov_dcap": [], "rejected_dcap": [],
+            "cov_vo": [], "rejected_vo": [], "rejected_vo_fused": [], "reported_vo": []}
     off = 0
     for s in sp.scenes:
         base = runner.scene_baselines(s, T_static[s.trailer_type])
@@ -160,12 +230,32 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             diag["rejected_dcap"].append(np.asarray(full.rejected[:, 2]))
             no_gnss = fusion.fuse_jit(**{**with_dcap, "tractor": None, "trailer": None})
             pred[GNSS_OUT].append(np.asarray(no_gnss.T_front_rear, np.float64))
+        if vo is not None:
+            sl = slice(off, off + len(s.rows))
+            dyaw = jnp.asarray(trailer_yaw_input(vo[0][s.name], None if cam_ok is None else cam_ok[sl]), jnp.float32)
+            vo_out = fusion.fuse_jit(**{**inputs, "tractor": None, "trailer": None}, noise=noise, trailer_yaw=dyaw,
+                                     dt=s.dt)
+            pred[VO_OUT].append(np.asarray(vo_out.T_front_rear, np.float64))
+            fused_vo = fusion.fuse_jit(**inputs, noise=noise, trailer_yaw=dyaw, dt=s.dt)
+            pred[FUSED_VO].append(np.asarray(fused_vo.T_front_rear, np.float64))
+            diag["cov_vo"].append(np.asarray(vo_out.cov_front_rear, np.float64))
+            diag["rejected_vo"].append(np.asarray(vo_out.rejected[:, 3]))
+            diag["rejected_vo_fused"].append(np.asarray(fused_vo.rejected[:, 3]))
+            diag["reported_vo"].append(np.asarray(vo_out.used[:, 4] | vo_out.rejected[:, 3]))
+            if dcap is not None:
+                with_both = {**with_dcap, "trailer_yaw": dyaw}
+                pred[FUSED_ALL_VO].append(np.asarray(fusion.fuse_jit(**with_both).T_front_rear, np.float64))
+                pred[DCAP_VO_OUT].append(np.asarray(
+                    fusion.fuse_jit(**{**with_both, "tractor": None, "trailer": None}).T_front_rear, np.float64))
         off += len(s.rows)
         diag["held"].append(np.asarray(out.held))
         diag["rejected"].append(np.asarray(out.rejected))
         diag["cov"].append(np.asarray(out.cov_front_rear, np.float64))
         diag["scale"].append(np.asarray(out.x[-1:, fusion.SCALE]))
     pred = {k: np.concatenate(v) for k, v in pred.items()}
+    if vo is not None:
+        pred[runner.KINEMATICS_VO] = runner.trailer_vo_baseline(sp, *vo)
+        pred = {k: pred[k] for k in rows}
     valid = {k: np.all(np.isfinite(v.reshape(len(v), -1)), -1) for k, v in pred.items()}
     return pred, valid, {k: np.concatenate(v) for k, v in diag.items() if v}
 
@@ -228,11 +318,22 @@ def _row(name: str, s: dict, n_total: int) -> str:
     return f"| {name} | {s['dT']:.3f} | {s['dz']:.3f} | {s['rra_rad']:.4f} | {s['n']} / {n_total} |"
 
 
+def _increment_note(v: dict) -> str:
+    def one(d):
+        return (f"measured / true {d['slope']:.2f} (slope), {d['turn_ratio']:.2f} (median on turns over 10 mrad a "
+                f"frame), residual RMS {d['rms_mrad']:.2f} mrad, {100 * d['beyond_5sigma']:.1f} % beyond 5 sigma")
+    text = f"Increments against the truth: {one(v['increments'])}"
+    if "increments_train" in v:
+        text += f"; on the training split {one(v['increments_train'])}"
+    man = "; ".join(f"{g} " + " / ".join(f"{x:.3f}" for x in rows.values()) for g, rows in v["by_maneuver"].items())
+    return f"{text}. ΔT (m) by maneuver ({' / '.join(next(iter(v['by_maneuver'].values())))}): {man}."
+
+
 def scenario_markdown(scenario: str, entry: dict, summ: dict, n: int) -> list[str]:
     """Markdown lines of one scenario: its table and the fused filter's diagnostics."""
     md = [f"### {scenario}", "", "| Method | ΔT (m) | Δz (m) | RRA (rad) | frames scored |",
           "|---|---:|---:|---:|---:|"]
-    md += [_row(k, summ[k], n) for k in ROWS + DCAP_ROWS if k in summ]
+    md += [_row(k, summ[k], n) for k in ALL_ROWS if k in summ]
     cov, gate = entry["fused_coverage"], entry["gnss_gate"]
     md += ["", (f"Fused: {entry['fused_held_frames']} held frames; gate rejections {entry['fused_rejected']}; "
                 f"translation errors inside the fused 68 % / 95 % intervals: {cov['in68']:.2f} / {cov['in95']:.2f}.")]
@@ -241,6 +342,12 @@ def scenario_markdown(scenario: str, entry: dict, summ: dict, n: int) -> list[st
                   f"{gate['clean_rejected']} clean fixes rejected.")
     if "scale_abs_error" in entry:
         md.append(f"Odometry scale at the clip's end: mean absolute error {entry['scale_abs_error']:.4f}.")
+    if "trailer_vo" in entry:
+        v = entry["trailer_vo"]
+        md.append(f"Trailer cameras: {v['reported']} increments reported; gated out {v['rejected_gnss_out']} "
+                  f"(GNSS out), {v['rejected_fused']} (with GNSS); GNSS out, translation errors inside the "
+                  f"68 % / 95 % intervals: {v['coverage_gnss_out']['in68']:.2f} / "
+                  f"{v['coverage_gnss_out']['in95']:.2f}. {_increment_note(v)}")
     if "detector" in entry:
         d = entry["detector"]
         md.append(f"Camera detector (frames x cameras): {d['true_pos']} faults flagged, {d['missed']} missed, "
@@ -264,6 +371,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dcap-error-fit", default=None,
                    help="dCAP predictions on the clean TRAINING split (save_dcap): fit dCAP's correlated error "
                         "(fusion.tune_dcap_error) and carry it as a state; default: dCAP's error is white")
+    p.add_argument("--trailer-vo", nargs="?", const=runner.TRAILER_VO_CACHE, default=None,
+                   help="fuse the trailer cameras' yaw increments (cache folder of runner.measure_trailer_vo, "
+                        f"default {runner.TRAILER_VO_CACHE}); adds the trailer-camera rows")
     p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
     p.add_argument("--table-id", default="fusion_dcap_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -277,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("dCAP error model from %s: tau %s s, correlated share %s", args.dcap_error_fit,
                  np.round(noise.dcap_tau, 2), np.round(noise.dcap_corr, 2))
     T_static = runner.static_per_trailer_type(train)
+    clean_vo = None  # the clean split's increments and the training fit, measured with the clean scenario
     results, md = {}, []
     os.makedirs(args.out, exist_ok=True)
     for scenario in ["clean"] + [x for x in args.scenarios.split(",") if x]:
@@ -290,20 +401,44 @@ def main(argv: list[str] | None = None) -> int:
                 if cand and os.path.isfile(os.path.join(args.dcap, f"{cand}.npz")):
                     dcap_file = os.path.join(args.dcap, f"{cand}.npz")
                     break
-        cam_ok = camera_ok(sp) if camera or dcap_file else None
+        cam_ok = camera_ok(sp) if camera or dcap_file or args.trailer_vo else None
         dcap = load_dcap(dcap_file, sp) if dcap_file else None
-        pred, valid, diag = run_rows(sp, T_static, noise, dcap, cam_ok, args.dcap_inflation)
+        vo = None
+        if args.trailer_vo:
+            if clean_vo is None or scenario.startswith("camera"):
+                # measure_trailer_vo keys its cache by each split's export: a faulted copy's images
+                # are measured and kept apart from the clean ones.
+                increments, fit = runner.measure_trailer_vo(train, (sp,), args.trailer_vo)
+                vo = (increments, fit)
+                if clean_vo is None:
+                    clean_vo = vo
+            else:
+                vo = clean_vo
+            noise_run = noise.replace(trailer_yaw=vo[1].meas_std)
+        else:
+            noise_run = noise
+        pred, valid, diag = run_rows(sp, T_static, noise_run, dcap, cam_ok, args.dcap_inflation, vo)
         gt = sp.T_front_rear
         summ = score(pred, valid, gt)
         entry = {"rows": {k: {m: v[m] for m in ("dT", "dx", "dy", "dz", "rra_rad", "n") if m in v}
                           for k, v in summ.items()},
                  "fused_held_frames": int(diag["held"].sum()),
-                 "fused_rejected": dict(zip(("gnss_tractor", "gnss_trailer", "dcap"),
-                                            diag["rejected"].sum(0).tolist())),
+                 "fused_rejected": dict(zip(fusion.SOURCES[1:4], diag["rejected"].sum(0).tolist())),
                  "fused_coverage": coverage(pred[FUSED], diag["cov"], gt)}
         if dcap is not None:
             entry["fused_dcap_coverage"] = coverage(pred[FUSED_ALL], diag["cov_dcap"], gt)
             entry["dcap_rejected"] = int(diag["rejected_dcap"].sum())
+        if vo is not None:
+            entry["trailer_vo"] = {"reported": int(diag["reported_vo"].sum()),
+                                   "rejected_gnss_out": int(diag["rejected_vo"].sum()),
+                                   "rejected_fused": int(diag["rejected_vo_fused"].sum()),
+                                   "meas_std": vo[1].meas_std,
+                                   "coverage_gnss_out": coverage(pred[VO_OUT], diag["cov_vo"], gt),
+                                   "increments": increment_diagnostics(sp, vo[0], vo[1].meas_std),
+                                   "by_maneuver": by_maneuver(pred, gt, sp.maneuver, (runner.KINEMATICS_VO, VO_OUT,
+                                                                                     FUSED, FUSED_VO))}
+            if scenario == "clean":
+                entry["trailer_vo"]["increments_train"] = increment_diagnostics(train, vo[0], vo[1].meas_std)
         manifest = faults.load_manifest(root)
         entry["gnss_gate"] = planted_rejections(sp, diag["rejected"][:, :2], manifest)
         if scenario == "odometry_scale":
@@ -322,6 +457,9 @@ def main(argv: list[str] | None = None) -> int:
                f"{len(train.scenes)} training scenes for tuning; {time.time() - t0:.0f} s."), "",
               ("dCAP rows from " + args.dcap if args.dcap else
                "No dCAP rows: no --dcap predictions given (experiments.calibration_table writes them)."), ""]
+    if clean_vo is not None:
+        header += [f"Trailer-camera rows: increments under {args.trailer_vo}, std {clean_vo[1].meas_std * 1e3:.2f} "
+                   "mrad a frame (runner.fit_trailer_vo on the clean training split).", ""]
     for name, text in (("fusion_table.md", "\n".join(header + md) + "\n"),
                        ("fusion_table.json", json.dumps({"noise": dataclasses.asdict(noise), "scenarios": results},
                                                         indent=1, default=float))):
@@ -343,11 +481,19 @@ def record_rows(args: argparse.Namespace, results: dict) -> None:
     notes = [f"{scen}: fused with dCAP, {e['dcap_rejected']} dCAP frames gated out; translation errors inside the "
              f"fused 68 % / 95 % intervals {e['fused_dcap_coverage']['in68']:.2f} / "
              f"{e['fused_dcap_coverage']['in95']:.2f}" for scen, e in results.items() if "fused_dcap_coverage" in e]
+    notes += [f"{scen}: trailer cameras (std {v['meas_std'] * 1e3:.2f} mrad a frame, fitted on the clean training "
+              f"split), {v['reported']} increments; gated out {v['rejected_gnss_out']} with GNSS out, "
+              f"{v['rejected_fused']} with GNSS; GNSS out, translation errors inside the 68 % / 95 % intervals "
+              f"{v['coverage_gnss_out']['in68']:.2f} / {v['coverage_gnss_out']['in95']:.2f}. " + _increment_note(v)
+              for scen, v in ((scen, e["trailer_vo"]) for scen, e in results.items() if "trailer_vo" in e)]
+    # The scenario list is part of the command only where it is not the default (all of them).
+    skip = ("record", "table_id", "date") + (("scenarios",) if args.scenarios == ",".join(faults.SCENARIOS) else ())
     command = "python -m experiments.fusion_table " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-        if v is not None and k not in ("record", "table_id", "date", "scenarios"))
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in skip)
+    sources = " and ".join(x for x, on in (("dCAP's predicted covariance", args.dcap),
+                                           ("the trailer cameras' yaw", args.trailer_vo)) if on) or "odometry and GNSS"
     table = results_doc.make_table(
-        args.table_id, f"Fusion with dCAP's predicted covariance per fault (issue 15), {args.split} split",
+        args.table_id, f"Fusion with {sources} per fault (issue 15), {args.split} split",
         rows, split=args.split, data=f"{args.data} (+ seeded faulted copies under {args.faults})", command=command,
         date=args.date, notes=notes)
     results_doc.record(args.record, table)

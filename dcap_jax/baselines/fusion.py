@@ -1,4 +1,5 @@
-"""One estimator for every source of trailer pose: odometry, dCAP and both GNSS units, gated.
+"""One estimator for every source of trailer pose: odometry, dCAP, both GNSS units and the trailer's
+cameras' yaw, gated.
 
 The state is the off-axle-hitch model of :mod:`dcap_jax.baselines.hitch` plus what the sensors
 get wrong, ``x (14,)`` (see ``STATE``):
@@ -41,13 +42,28 @@ GNSS heading. With no report at all the weights stay at the prior shares.
 Per frame, :func:`fuse` predicts the state from the interval's odometry (wheel speed and tractor
 gyro, the same RK4 of the hitch model as :func:`hitch.hitch_kinematics`) and then updates it with
 each source that reports, in order: the tractor GNSS unit (antenna xy, heading), the trailer unit
-(antenna xy, heading), dCAP's ``T_front_rear`` with its covariance. Every update is gated: its
+(antenna xy, heading), dCAP's ``T_front_rear`` with its covariance, and the trailer's yaw increment
+from its own cameras (:mod:`dcap_jax.baselines.trailer_vo`, below). Every update is gated: its
 innovation's squared Mahalanobis distance must stay under a chi-square quantile of its dimension
-(:class:`FusionNoise`), so a multipath jump of a few metres or a dCAP frame far from the state is
-rejected, not averaged in. NaN means "no report": a NaN GNSS fix or dCAP pose is skipped, a NaN
-odometry sample turns the prediction into a hold (state kept, covariance grown by
-``FusionNoise.hold_*``). A frame on which nothing was used (no odometry and no accepted update) is
-flagged ``held``.
+(:class:`FusionNoise`), so a multipath jump of a few metres, a dCAP frame far from the state or a
+mismatched camera pair is rejected, not averaged in. NaN means "no report": a NaN GNSS fix, dCAP
+pose or yaw increment is skipped, a NaN odometry sample turns the prediction into a hold (state
+kept, covariance grown by ``FusionNoise.hold_*``). A frame on which nothing was used (no odometry
+and no accepted update) is flagged ``held``.
+
+The trailer-yaw measurement (:func:`trailer_yaw_residual`) is the trailer's yaw change over the
+interval (k-1, k]: the tractor's, ``mean(w - gyro_bias) dt``, minus the articulation's. The state
+holds frame k only, so the articulation at k-1 is recovered from ``x_k`` by stepping the same RK4
+of the hitch model backwards over the interval's odometry (packed into the measurement vector):
+the exact inverse of the prediction to RK4's order, and no extra state. Cloning the previous
+articulation into the state (a stochastic clone) would make the increment exact for the linearized
+filter but grows the state, every Jacobian and the compile; with the odometry shared by the
+prediction and this model, the one approximation left is that the gyro noise of the interval is
+counted in both as if independent, and the trailer's yaw change depends on the gyro only through
+the hitch offset's term (``M w cos(beta) / L2``), so that shared noise is small. What the increment
+sees is the articulation through ``v sin(beta) / L2`` (0.08 rad of increment per rad of
+articulation over a 0.1-s frame at 10 m/s behind a 12-m trailer): with no GNSS at all it pins the
+articulation, which odometry alone can only carry from a guessed start.
 
 dCAP pose measurement convention (:func:`pose_residual`, also that of the output covariance
 ``cov_front_rear``): the 6-vector ``[t_meas - t_model (3), log(R_model^T R_meas) (3)]``:
@@ -81,8 +97,8 @@ ODO = 4
 6 dCAP-error process variances (:func:`predict_state`, :func:`process_cov`)."""
 ITERATIONS = 3
 """Relinearizations of each update (:func:`gated_update`)."""
-SOURCES = ("odometry", "gnss_tractor", "gnss_trailer", "dcap")
-"""Columns of :attr:`FusionOutput.used`; the last three are also those of ``rejected`` and ``nis``."""
+SOURCES = ("odometry", "gnss_tractor", "gnss_trailer", "dcap", "trailer_yaw")
+"""Columns of :attr:`FusionOutput.used`; all but the first are also those of ``rejected`` and ``nis``."""
 
 
 @struct.dataclass
@@ -112,9 +128,19 @@ class FusionNoise:
     hold_pos: float = 2.0  # m (up to 20 m/s)
     hold_yaw: float = 0.05  # rad (0.5 rad/s)
     hold_beta: float = 0.03  # rad (0.3 rad/s)
+    # The trailer cameras' yaw increment (rad per frame): the training split's spread about the
+    # hitch model from the true start (runner.fit_trailer_vo; 0.9 mrad on data/default).
+    trailer_yaw: float = 0.001
     # Gates: chi-square 99.9 % quantiles of 3 (each GNSS unit) and 6 (dCAP) degrees of freedom.
     gate_gnss: float = 16.27
     gate_dcap: float = 22.46
+    # The trailer cameras' increment: a 5-sigma gate (1 dof; nis 25), and beyond it a likelihood
+    # that keeps growing (gated_update's tail 1, Huber) in the start hypotheses' weights. Chosen on
+    # val, GNSS out (docs/results.md): their shortfall on turns is a bias of several sigma that the
+    # 99.9 % gate (10.83) rejected, leaving the articulation to the odometry on every turn, and the
+    # bounded tail let a confidently wrong start hypothesis outscore the right one on frame 1.
+    gate_trailer_yaw: float = 25.0
+    tail_trailer_yaw: float = 1.0
     # Articulation prior from the first odometry sample (fuse): share of clips that start at the
     # hitch model's steady-state articulation for their curvature, and their spread about it (rad).
     beta_ss_share: float = 0.0
@@ -134,9 +160,9 @@ class FusionOutput:
     T_front_rear: jax.Array  # (T, 4, 4) CAM_BACK in CAM_FRONT from the state
     cov_front_rear: jax.Array  # (T, 6, 6) covariance of T_front_rear in pose_residual's convention
     articulation_rate: jax.Array  # (T,) rad/s, d(beta)/dt of the hitch model at the state
-    used: jax.Array  # (T, 4) bool, SOURCES order: the source reported and was accepted (odometry: valid)
-    rejected: jax.Array  # (T, 3) bool: gnss_tractor, gnss_trailer, dcap reported but failed the gate
-    nis: jax.Array  # (T, 3) squared Mahalanobis distance of each update's innovation (NaN: no report)
+    used: jax.Array  # (T, 5) bool, SOURCES order: the source reported and was accepted (odometry: valid)
+    rejected: jax.Array  # (T, 4) bool: gnss_tractor, gnss_trailer, dcap, trailer_yaw reported but failed the gate
+    nis: jax.Array  # (T, 4) squared Mahalanobis distance of each update's innovation (NaN: no report)
     held: jax.Array  # (T,) bool: no valid source this frame; the estimate is the last one, P grown
 
 
@@ -196,6 +222,21 @@ def predict_state(x: jax.Array, u: jax.Array, geom: HitchGeometry, dt: float) ->
             .at[BETA].set(beta).at[DCAP_ERR].multiply(u[ODO:ODO + 6]))
 
 
+def trailer_yaw_residual(x: jax.Array, z: jax.Array, geom: HitchGeometry, dt: float) -> jax.Array:
+    """Measured minus modelled trailer yaw change over the interval that ends at the state's frame.
+
+    ``x (14,)``: the state at frame k; ``z (5,)``: ``[dyaw, v0, w0, v1, w1]``, the measured yaw
+    change of the trailer from frame k-1 to k (rad) and the interval's wheel speed and gyro at its
+    two ends (as :func:`predict_state`'s input). The model: the tractor's yaw change (trapezoid of
+    the bias-corrected gyro, as :func:`hitch.trailer_yaw_change`) minus the articulation change,
+    ``beta_k`` minus the articulation one RK4 step back from it (module docstring). ``-> (1,)``.
+    """
+    v0, w0, v1, w1 = x[SCALE] * z[1], z[2] - x[BIAS], x[SCALE] * z[3], z[4] - x[BIAS]
+    beta_prev = hitch._rk4(x[BETA], v1, w1, v0, w0, geom, -dt)
+    model = 0.5 * (w0 + w1) * dt - (x[BETA] - beta_prev)
+    return geo.wrap_angle(jnp.where(jnp.isfinite(z[0]), z[0], 0.0) - model)[None]
+
+
 def process_cov(x: jax.Array, u: jax.Array, noise: FusionNoise, geom: HitchGeometry, dt: float) -> jax.Array:
     """``Q (14, 14)`` of one predicted step from ``x`` with input ``u`` (:func:`predict_state`).
 
@@ -243,11 +284,15 @@ def initial_state(noise: FusionNoise, dtype=jnp.float32,
 
 
 def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.Array, gate: jax.Array,
-                 iterations: int = ITERATIONS, with_loglik: bool = False):
+                 iterations: int = ITERATIONS, with_loglik: bool = False, tail: jax.Array | float = 0.0):
     """One iterated-EKF update with a Mahalanobis gate. ``-> (x, P, accepted (), nis ())``, and with
-    ``with_loglik`` a fifth ``loglik ()``: ``-(min(nis, gate) + log det S) / 2`` where the source
-    reported, else 0 (a bounded likelihood: a gated-out report costs the gate, so hypotheses can be
-    compared on the same reports, :func:`fuse`'s articulation prior).
+    ``with_loglik`` a fifth ``loglik ()``: ``-(c(nis) + log det S) / 2`` where the source reported,
+    else 0, with ``c(nis) = min(nis, gate)`` for ``tail = 0`` (a bounded likelihood: a gated-out
+    report costs the gate, so hypotheses can be compared on the same reports, :func:`fuse`'s
+    articulation prior) and, beyond the gate, ``gate + tail * 2 sqrt(gate) (sqrt(nis) - sqrt(gate))``
+    (``tail = 1``: Huber's loss in the Mahalanobis distance, linear beyond the gate). The bound lets
+    a hypothesis that is confidently wrong (small ``S``) outscore a vague right one on the first
+    report, since the vague one pays ``log det S``; a linear tail still grows with the miss.
 
     ``residual(x) -> y (k,)`` is measurement minus model (angles already wrapped); its Jacobian
     from ``jax.jacfwd`` is ``-H``. ``R (k, k)``; ``valid ()`` bool: the source reported. The update
@@ -283,13 +328,17 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
     out = (jnp.where(ok, xi, x), jnp.where(ok, P_new, P), ok, jnp.where(valid, nis, jnp.nan))
     if not with_loglik:
         return out
-    ll = -0.5 * (jnp.minimum(jnp.where(jnp.isfinite(nis), nis, gate), gate) + jnp.linalg.slogdet(S)[1])
+    d = jnp.where(jnp.isfinite(nis), nis, gate)
+    # Written so that gate = inf gives the plain Gaussian likelihood (no inf * 0).
+    beyond = jnp.where(d > gate, 2.0 * jnp.sqrt(jnp.where(d > gate, gate, 0.0))
+                       * (jnp.sqrt(d) - jnp.sqrt(jnp.where(d > gate, gate, 0.0))), 0.0)
+    ll = -0.5 * (jnp.minimum(d, gate) + tail * beyond + jnp.linalg.slogdet(S)[1])
     return out + (jnp.where(valid, ll, 0.0),)
 
 
 def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: jax.Array, zs, valids, gates,
               hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None, Q_fn=None,
-              with_loglik: bool = False):
+              with_loglik: bool = False, tails=None):
     """Gated EKF over T steps with several measurement sources, updated in order each step.
 
     ``f(x, u) -> x'``; ``residuals``: a tuple of ``r_i(x, z_i) -> y_i (k_i,)``; ``Q (n, n)`` or
@@ -301,8 +350,10 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
     infinite gates and every source valid this is the Kalman filter with sequential updates (tests
     compare with filterpy).
     Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``, and with ``with_loglik`` a
-    fifth ``loglik (T,)``: each step's summed :func:`gated_update` log-likelihoods.
+    fifth ``loglik (T,)``: each step's summed :func:`gated_update` log-likelihoods, per source with
+    its ``tails`` entry (default 0: bounded at the gate).
     """
+    tails = (0.0,) * len(residuals) if tails is None else tuple(tails)
     T = us.shape[0]
     Qs = jnp.broadcast_to(Q, (T,) + Q.shape[-2:])
     Rs = tuple(jnp.broadcast_to(R, (T,) + R.shape[-2:]) for R in Rs)
@@ -318,8 +369,9 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
         x = jnp.where(uv, f(x, u), x)
         P = jnp.where(uv, Fk @ P @ Fk.T + Qk, P + hold_Q)
         acc, nis, ll = [], [], jnp.zeros((), x.dtype)
-        for r, z, R, v, g in zip(residuals, zk, Rk, vk, gates):
-            x, P, a, d, *lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=with_loglik)
+        for r, z, R, v, g, tl in zip(residuals, zk, Rk, vk, gates, tails):
+            x, P, a, d, *lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=with_loglik,
+                                           tail=tl)
             acc.append(a)
             nis.append(d)
             ll = ll + sum(lk)
@@ -365,7 +417,8 @@ def _as_cov6(cov: jax.Array) -> jax.Array:
 def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: FusionNoise = FusionNoise(),
          tractor: GnssImu | None = None, trailer: GnssImu | None = None,
          dcap_pose: jax.Array | None = None, dcap_cov: jax.Array | None = None,
-         dcap_weight: jax.Array | None = None, dt: float = 0.1) -> FusionOutput:
+         dcap_weight: jax.Array | None = None, trailer_yaw: jax.Array | None = None,
+         dt: float = 0.1) -> FusionOutput:
     """Fuse every available source over one scene of T frames. ``-> FusionOutput``.
 
     ``speed (T,)``: wheel odometry (m/s); ``yaw_rate (T,)``: tractor gyro z (rad/s); NaN =
@@ -375,7 +428,10 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     ``(T, 6, 6)`` or ``(T, 6)`` variances (module docstring), or None. ``dcap_weight (T,)``
     (default 1) multiplies only the white part of dCAP's covariance: a frame-local fault (a
     camera failed, :func:`dcap_covariance_weight`), not a change of the correlated error's scale.
-    Pure: jit with ``dt`` static.
+    ``trailer_yaw (T,)``: the trailer's yaw change from frame k-1 to k seen by its cameras (rad;
+    :func:`dcap_jax.baselines.trailer_vo.trailer_yaw_increments` shifted by one frame, element 0
+    and missing ones NaN), std ``noise.trailer_yaw``, or None; used only where the interval's
+    odometry is valid (the model needs it). Pure: jit with ``dt`` static.
     """
     speed = jnp.asarray(speed)
     dtype = speed.dtype
@@ -399,6 +455,13 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     weight = jnp.ones(T, dtype) if dcap_weight is None else jnp.asarray(dcap_weight, dtype)
     if weight.shape != (T,):
         raise ValueError(f"dcap_weight must be ({T},), got {weight.shape}")
+    dyaw = jnp.full(T, jnp.nan, dtype) if trailer_yaw is None else jnp.asarray(trailer_yaw, dtype)
+    if dyaw.shape != (T,):
+        raise ValueError(f"trailer_yaw must be ({T},) (the increment from frame k-1 to k, element 0 NaN), got "
+                         f"{dyaw.shape}")
+    # Frame 0 has no interval to measure a change over, whatever the caller put there.
+    v_yaw = jnp.isfinite(dyaw) & odo_ok & (jnp.arange(T) > 0)
+    z_yaw = jnp.concatenate([jnp.where(v_yaw, dyaw, 0.0)[:, None], jnp.where(odo_ok[:, None], odo, 0.0)], -1)
     corr = jnp.clip(jnp.broadcast_to(jnp.asarray(noise.dcap_corr, dtype), (6,)), 0.0, 0.99)
     phi = jnp.exp(-dt / jnp.broadcast_to(jnp.asarray(noise.dcap_tau, dtype), (6,)))
     # The correlated error's scale s_k: dCAP's own, carried over frames without a prediction.
@@ -420,6 +483,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
         return pose_residual(z, front_rear_of_state(x, geom)) - x[DCAP_ERR]
 
     R_gnss = jnp.diag(jnp.array([noise.gnss_pos**2, noise.gnss_pos**2, noise.gnss_heading**2], dtype))
+    R_yaw = jnp.reshape(jnp.asarray(noise.trailer_yaw, dtype) ** 2, (1, 1))
     x0, P0 = initial_state(noise, dtype, corr * var[0])
     us = jnp.concatenate([jnp.where(odo_ok[:, None], odo, 0.0), factor, q_err], -1)
     n = x0.shape[0]
@@ -435,11 +499,14 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     def run(x_init, P_init):
         return gated_ekf(
             lambda x, u: predict_state(x, u, geom, dt),
-            (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap),
-            x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap), us,
-            (z_tr, z_tl, dcap_pose), (v_tr, v_tl, v_dc), (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap),
+            (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap,
+             lambda x, z: trailer_yaw_residual(x, z, geom, dt)),
+            x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap, R_yaw), us,
+            (z_tr, z_tl, dcap_pose, z_yaw), (v_tr, v_tl, v_dc, v_yaw),
+            (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap, noise.gate_trailer_yaw),
             hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
             Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt), with_loglik=True,
+            tails=(0.0, 0.0, 0.0, noise.tail_trailer_yaw),
         )
 
     xs2, Ps2, acc2, nis2, ll2 = jax.vmap(run)(x0s, P0s)
@@ -463,7 +530,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     cov_fr = jax.vmap(pose_cov)(xs, Ps, T_fr)
     rate = jax.vmap(lambda x, o: hitch.articulation_rate(x[BETA], x[SCALE] * o[2], o[3] - x[BIAS], geom))(xs, odo)
     used = jnp.concatenate([odo_ok[:, None], acc], -1)
-    rejected = jnp.stack([v_tr, v_tl, v_dc], -1) & ~acc
+    rejected = jnp.stack([v_tr, v_tl, v_dc, v_yaw], -1) & ~acc
     return FusionOutput(x=xs, P=Ps, T_front_rear=T_fr, cov_front_rear=cov_fr,
                         articulation_rate=jnp.where(odo_ok, rate, jnp.nan), used=used, rejected=rejected,
                         nis=nis, held=~jnp.any(used, -1))

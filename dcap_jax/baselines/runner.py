@@ -660,14 +660,18 @@ TRAILER_VO_CACHE = "runs/trailer_vo"
 def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE
                        ) -> tuple[dict[str, np.ndarray], TrailerVOFit]:
     """The trailer cameras' increments of the scenes of ``train`` (a training split) and ``others``
-    (:func:`trailer_vo_increments`, kept under ``cache`` as ``<export name>_<split>.npz``), and
-    the :class:`TrailerVOFit` of ``train``: what :func:`trailer_vo_baseline` needs."""
+    (:func:`trailer_vo_increments`, kept under ``cache`` as ``<export name>_<split>.npz``, the
+    export being each split's own), and the :class:`TrailerVOFit` of ``train``: what
+    :func:`trailer_vo_baseline` needs. ``others`` may come from other exports than ``train`` (a
+    faulted copy's val split, its mounts measured on the clean training split)."""
     import os
 
     rotations = trailer_camera_rotations(train.root, "train")
-    stem = os.path.join(cache, os.path.basename(os.path.abspath(train.root)))
     increments: dict[str, np.ndarray] = {}
     for sp in (train, *others):
+        # Named after the split's own export: a faulted copy's images (a blacked-out camera) must
+        # never be read from the clean export's cache, which holds the same scene names.
+        stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
         increments.update(trailer_vo_increments(sp, rotations, cache=f"{stem}_{sp.name}.npz"))
     return increments, fit_trailer_vo(train, increments)
 

@@ -208,6 +208,8 @@ def test_bad_input_is_a_clear_error():
     geom, _, speed, yaw_rate, _, _ = _scene(T=10)
     with pytest.raises(ValueError, match="yaw_rate"):
         fusion.fuse(speed, yaw_rate[:5], geom)
+    with pytest.raises(ValueError, match="trailer_yaw"):
+        fusion.fuse(speed, yaw_rate, geom, trailer_yaw=jnp.zeros(9))
     with pytest.raises(ValueError, match="dcap_cov"):
         fusion.fuse(speed, yaw_rate, geom, dcap_pose=jnp.broadcast_to(jnp.eye(4), (10, 4, 4)))
 
@@ -344,3 +346,74 @@ def test_steady_state_articulation_holds_the_hitch_still():
     assert hitch.fit_start_shrink(np.array([0.0, np.nan]), np.array([0.1, 0.2])) == 0.0
     with pytest.raises(ValueError, match=r"must both be \(N,\)"):
         hitch.fit_start_shrink(np.zeros(3), np.zeros(2))
+
+
+def _trailer_yaw(truth, sigma: float, seed: int = 0) -> jax.Array:
+    """The trailer's true yaw change from frame k-1 to k (NaN at frame 0) plus white noise."""
+    inc = np.diff(truth["yaw"] - truth["beta"])
+    inc = inc + sigma * np.random.default_rng(seed).standard_normal(len(inc))
+    return jnp.asarray(np.concatenate([[np.nan], inc]), jnp.float32)
+
+
+def test_trailer_yaw_pins_the_articulation_without_gnss():
+    """No GNSS, a start 0.3 rad off the prior: odometry alone carries the wrong start for the whole
+    clip; the trailer cameras' yaw increments (0.5 mrad noise) pull it to the truth in a few frames."""
+    geom, truth, speed, yaw_rate, _, _ = _scene(seed=6, beta0=0.3)
+    T = speed.shape[0]
+    # The noise passed explicitly in every call with increments: one compiled program for these
+    # two tests (jit keys on the arguments passed; a default is baked in).
+    out = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=_trailer_yaw(truth, 5e-4), dt=DT)
+    odo = fusion.fuse_jit(speed, yaw_rate, geom, dt=DT)
+    settled = slice(10, None)
+
+    def beta_err(o):
+        return np.abs(np.asarray(o.x[settled, fusion.BETA]) - truth["beta"][settled])
+
+    assert beta_err(out).mean() < 0.01 and beta_err(out).mean() < 0.2 * beta_err(odo).mean(), (
+        beta_err(out).mean(), beta_err(odo).mean())
+    err, err_odo = _dT(out.T_front_rear, truth["T_front_rear"]), _dT(odo.T_front_rear, truth["T_front_rear"])
+    assert err[settled].mean() < 0.3 * err_odo[settled].mean(), (err[settled].mean(), err_odo[settled].mean())
+    # Frame 0 has no interval to measure; every later increment is used.
+    assert not bool(out.used[0, 4]) and bool(jnp.all(out.used[1:, 4])) and not bool(jnp.any(out.rejected[:, 3]))
+    # NaN increments are no report: the same filter as without them.
+    nan = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=jnp.full(T, jnp.nan, jnp.float32),
+                          dt=DT)
+    np.testing.assert_allclose(np.asarray(nan.x), np.asarray(odo.x), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(nan.P), np.asarray(odo.P), rtol=0, atol=1e-6)
+    assert not bool(jnp.any(nan.used[:, 4])) and not bool(jnp.any(nan.rejected[:, 3]))
+    assert bool(jnp.all(jnp.isnan(nan.nis[:, 3])))
+
+
+def test_trailer_yaw_outlier_is_gated():
+    geom, truth, speed, yaw_rate, _, _ = _scene(seed=6, beta0=0.3)
+    bad = slice(30, 33)
+    planted = _trailer_yaw(truth, 5e-4).at[bad].add(0.05)  # a mismatched image pair: 50 sigma
+    out = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=planted, dt=DT)
+    ungated = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(gate_trailer_yaw=jnp.inf),
+                              trailer_yaw=planted, dt=DT)
+    rejected = np.asarray(out.rejected[:, 3])
+    assert rejected[bad].all() and rejected.sum() == 3, np.flatnonzero(rejected)
+    assert not bool(jnp.any(out.used[bad, 4])) and bool(jnp.all(out.used[bad, 0]))
+    after = slice(30, 36)
+    err = np.abs(np.asarray(out.x[after, fusion.BETA]) - truth["beta"][after]).max()
+    err_ungated = np.abs(np.asarray(ungated.x[after, fusion.BETA]) - truth["beta"][after]).max()
+    assert err < 0.01 and err_ungated > 3 * err, (err, err_ungated)
+
+
+def test_gated_update_likelihood_beyond_the_gate():
+    """nis 12.5 against a gate of 10.83: bounded at the gate, Huber's linear tail, or (no gate) Gaussian."""
+    x, P, R = jnp.zeros(2), jnp.eye(2), jnp.eye(1)
+
+    def res(s):
+        return jnp.array([5.0]) - s[:1]  # S = 2, nis = 12.5
+
+    def ll(gate, tail):
+        return float(fusion.gated_update(x, P, res, R, True, gate, with_loglik=True, tail=tail)[4])
+
+    log_s = np.log(2.0)
+    assert ll(10.83, 0.0) == pytest.approx(-(10.83 + log_s) / 2, rel=1e-5)
+    huber = 10.83 + 2 * np.sqrt(10.83) * (np.sqrt(12.5) - np.sqrt(10.83))
+    assert ll(10.83, 1.0) == pytest.approx(-(huber + log_s) / 2, rel=1e-5)
+    assert ll(jnp.inf, 1.0) == pytest.approx(-(12.5 + log_s) / 2, rel=1e-5)
+    # Inside the gate the tail changes nothing.
+    assert ll(25.0, 1.0) == pytest.approx(ll(25.0, 0.0)) == pytest.approx(-(12.5 + log_s) / 2, rel=1e-5)

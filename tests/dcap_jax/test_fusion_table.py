@@ -23,3 +23,41 @@ def test_dcap_file_round_trip_in_split_order(tmp_path):
     assert np.all(np.isnan(T_out[4])) and np.all(np.isnan(cov[4]))  # scene c has no prediction
     with pytest.raises(ValueError, match="cov"):
         fusion_table.save_dcap(path, T, var[:, :5], np.array(["a"] * 4), np.arange(4))
+
+
+def test_trailer_yaw_input_shifts_by_a_frame_and_drops_failed_cameras():
+    per_camera = np.array([[0.01, 0.02, 0.03], [0.011, 0.5, 0.031], [0.012, 0.022, np.nan]])  # (3, T - 1), T = 4
+    out = fusion_table.trailer_yaw_input(per_camera)
+    assert out.shape == (4,) and np.isnan(out[0])
+    np.testing.assert_allclose(out[1:], [0.011, 0.022, 0.0305])
+    # The second trailer camera (rig.TRAILER_CAMS[1]) frozen at frame 2: its increments into and out
+    # of frame 2 are dropped before the median.
+    ok = np.ones((4, 6), bool)
+    ok[2, fusion_table.rig.TRAILER_CAMS[1]] = False
+    masked = fusion_table.trailer_yaw_input(per_camera, ok)
+    np.testing.assert_allclose(masked[1:], [0.011, 0.021, 0.03])
+
+
+def test_measure_trailer_vo_keeps_each_export_in_its_own_cache(monkeypatch, tmp_path):
+    """A faulted copy holds the clean export's scene names: its increments must not be read from,
+    or written to, the clean export's cache file."""
+    from dcap_jax.baselines import runner
+
+    caches = []
+    monkeypatch.setattr(runner, "trailer_camera_rotations", lambda root, split="train": {})
+    monkeypatch.setattr(runner, "trailer_vo_increments",
+                        lambda sp, rotations, cfg=None, cache=None: caches.append(cache) or {})
+    monkeypatch.setattr(runner, "fit_trailer_vo", lambda train, increments: None)
+    train = types.SimpleNamespace(root="data/default", name="train")
+    clean = types.SimpleNamespace(root="data/default", name="val")
+    faulted = types.SimpleNamespace(root="data/faults_default/default_val_camera_drop_s0", name="val")
+    runner.measure_trailer_vo(train, (clean, faulted), str(tmp_path))
+    assert caches == [str(tmp_path / "default_train.npz"), str(tmp_path / "default_val.npz"),
+                      str(tmp_path / "default_val_camera_drop_s0_val.npz")]
+
+
+def test_the_gate_sweep_refuses_the_test_split():
+    from experiments import fusion_vo_gate
+
+    with pytest.raises(SystemExit, match="run it on val"):
+        fusion_vo_gate.main(["--split", "test"])
