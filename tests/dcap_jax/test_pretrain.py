@@ -19,8 +19,10 @@ from dcap_jax.stt4at import geometry as geo
 
 IMAGE = (16, 32)
 MODEL = {"image_size": list(IMAGE), "patch_size": 8, "iterations": 1}
+# Colour jitter on: the jitter test's step is then the fixture's compiled one.
+JITTER = pt.AugmentConfig(brightness=0.3, contrast=0.3, saturation=0.3)
 PCFG = pt.PretrainConfig(model=MODEL, heads=pt.HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2,
-                         num_steps=4, warmup_steps=1, log_every=2, grad_scales=2)
+                         num_steps=4, warmup_steps=1, log_every=2, grad_scales=2, augment=JITTER)
 
 
 @pytest.fixture(scope="module")
@@ -120,9 +122,9 @@ def test_pretraining_never_reads_val_or_test_for_training():
 
 
 def test_colour_jitter_changes_the_input_images_only_and_old_configs_load_without_it():
-    jitter = pt.AugmentConfig(brightness=0.3, contrast=0.3, saturation=0.3)
-    spec_on = pt.PretrainSpec.of(dataclasses.replace(PCFG, augment=jitter))
-    spec_off = pt.PretrainSpec.of(PCFG)
+    jitter = PCFG.augment
+    spec_on = pt.PretrainSpec.of(PCFG)
+    spec_off = pt.PretrainSpec.of(dataclasses.replace(PCFG, augment=pt.AugmentConfig()))
     rng = np.random.default_rng(0)
     n, s, (h, w) = 2, 6, IMAGE
     hw = output_size(PCFG.model_config(), PCFG.heads)
@@ -145,7 +147,9 @@ def test_colour_jitter_changes_the_input_images_only_and_old_configs_load_withou
     # The loss is taken on the jittered images against the unchanged targets.
     net = pt.GeometryNet(spec_on.model, spec_on.heads)
     want = jax.jit(lambda p, im: pt.total_loss(net.apply(p, im), batch, spec_on)[1]["loss"])(on.params, x)
-    assert float(jax.jit(pt.pretrain_step)(on, batch)[1]["loss"]) == pytest.approx(float(want), rel=1e-4)
+    # Compiled as pretrain() compiles it (the state donated, here a copy): one program with the fixture's.
+    step = jax.jit(pt.pretrain_step, donate_argnums=0)
+    assert float(step(jax.tree.map(jnp.copy, on), batch)[1]["loss"]) == pytest.approx(float(want), rel=1e-4)
     # Recolouring tints each class of each view by one gain; it needs the classes at image resolution.
     recol = on.replace(spec=dataclasses.replace(spec_off, recolour=0.5))
     with pytest.raises(ValueError, match="seg_image"):
@@ -265,10 +269,11 @@ def test_make_pretrain_script_writes_checkpoint_png_and_table(dense_export, tmp_
 
     cfg_file = tmp_path / "tiny_pretrain.py"
     cfg_file.write_text(
-        "from dcap_jax.pretrain import HeadsConfig, PretrainConfig\n"
+        "from dcap_jax.pretrain import AugmentConfig, HeadsConfig, PretrainConfig\n"
         f"def get_config():\n    return PretrainConfig(name='t', model={MODEL!r}, data_root={dense_export!r}, "
         "heads=HeadsConfig(features=8, upsample=1, pose_hidden=16), batch_size=2, num_steps=4, warmup_steps=1, "
-        "grad_scales=2)\n")  # PCFG's step spec: the script reuses the fixture's compiled step
+        f"grad_scales=2, augment=AugmentConfig(**{dataclasses.asdict(JITTER)!r}))\n")  # PCFG's step spec: the
+    # script reuses the fixture's compiled step
     run, results = tmp_path / "run", tmp_path / "results.json"
     assert script.main(["--config", str(cfg_file), "--run-dir", str(run), "--record", str(results)]) == 0
     assert "depth abs-rel" in capsys.readouterr().out
