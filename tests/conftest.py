@@ -15,6 +15,11 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("DCAP_JAX_CACHE", _CACH
 # of pytest against 10 min 32 s, 1,159 s of CPU against 1,233 s; the fresh clone that followed
 # took 10 min 30 s, so the gain is within the run-to-run spread. Kept: a second run loads more.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# XLA:CPU's legacy elemental emitters instead of its fusion emitters: the MJX rollout compiles in
+# 18 s instead of 28-35 s and runs 10x faster (0.07-0.10 s against 0.8-1.3 s, benchmarks.md).
+_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
 
 import jax  # noqa: E402,F401
 

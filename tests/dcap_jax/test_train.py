@@ -191,7 +191,8 @@ def test_data_parallel_on_four_devices_matches_one(uninterrupted, tmp_path):
     expected, _ = uninterrupted
     script = _DATA_PARALLEL.format(tests=str(Path(__file__).parent), run=str(tmp_path / "dp"),
                                    out=str(tmp_path / "p.npz"))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     val = json.loads(proc.stdout.strip().splitlines()[-1])
