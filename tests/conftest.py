@@ -25,8 +25,7 @@ import jax  # noqa: E402,F401
 
 import articulated_sim  # noqa: E402,F401  (imports mujoco.mjx quietly before any test module does)
 
-# The costliest test files, longest first (a fresh clone's --durations=0 on the 2-core CPU,
-# 2026-12-22: 156 s for test_pretrain down to 27 s for test_gnss). With
+# The costliest test files, longest first (seconds of a fresh-cache run on the 2-core CPU). With
 # `-n 2 --dist loadfile` a worker takes the next file whenever it is free, so starting the long
 # files first leaves the short ones (every file not named here, in collection order) to fill the
 # gaps, and both workers finish together. xdist's own order (files with the most tests first) sent
@@ -34,19 +33,17 @@ import articulated_sim  # noqa: E402,F401  (imports mujoco.mjx quietly before an
 # on alone for over a minute.
 _COSTLIEST_FIRST = (
     "dcap_jax/test_pretrain.py",
-    "dcap_jax/test_train.py",
     "articulated_sim/test_dataset.py",
-    "dcap_jax/test_uncertainty.py",
-    "test_notebook.py",
+    "dcap_jax/test_train.py",
     "dcap_jax/test_models.py",
+    "dcap_jax/test_uncertainty.py",
     "dcap_jax/test_fusion.py",
-    "dcap_jax/test_hitch_head.py",
     "articulated_sim/test_randomize.py",
-    "articulated_sim/test_raster.py",
-    "articulated_sim/test_rollout.py",
+    "dcap_jax/test_hitch_head.py",
     "articulated_sim/test_render.py",
+    "articulated_sim/test_rollout.py",
+    "test_notebook.py",
     "dcap_jax/test_experiments.py",
-    "articulated_sim/test_gnss.py",
 )
 _TESTS = os.path.dirname(os.path.abspath(__file__))
 
