@@ -507,6 +507,22 @@ def test_trailer_vo_row_starts_where_the_trailer_cameras_put_it(export_root, spl
     assert to_claim.mean() < 0.05 < free_to_claim.mean()
 
 
+def test_trailer_vo_gain_reads_each_cameras_share_of_the_true_yaw(splits):
+    from experiments import trailer_vo_gain
+
+    _, val = splits
+    true = {s.name: np.asarray(hitch.trailer_yaw_change(jnp.float32(s.yaw_rate), jnp.float32(s.articulation), s.dt))
+            for s in val.scenes}
+    claimed = {n: np.stack([0.5 * d, 0.9 * d, np.where(np.arange(d.size) % 2, np.nan, d)]) for n, d in true.items()}
+    g = trailer_vo_gain.gains(val, claimed, min_turn=1e-4)
+    assert g["CAM_BACK"][0] == pytest.approx(0.5) and g["CAM_BACK_LEFT"][0] == pytest.approx(0.9)
+    assert g["CAM_BACK_RIGHT"][0] == pytest.approx(1.0) and 0.3 < g["CAM_BACK_RIGHT"][1] < 0.7
+    # The median of two cameras is their mean (0.7) where the third is missing, else 0.9.
+    assert 0.7 - 1e-6 <= g["median of three"][0] <= 0.9 + 1e-6 and g["median of three"][1] == 1.0
+    with pytest.raises(ValueError, match="no frame turning"):
+        trailer_vo_gain.gains(val, claimed, min_turn=10.0)
+
+
 def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypatch):
     from dcap_jax.baselines import trailer_vo
 
