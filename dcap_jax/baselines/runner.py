@@ -657,14 +657,17 @@ TRAILER_VO_CACHE = "runs/trailer_vo"
 """Where :func:`trailer_vo_articulation` and ``experiments.pose_table --trailer-vo`` keep the increments."""
 
 
-def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE
+def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE, cfg=None
                        ) -> tuple[dict[str, np.ndarray], TrailerVOFit]:
     """The trailer cameras' increments of the scenes of ``train`` (a training split) and ``others``
-    (:func:`trailer_vo_increments`, kept under ``cache`` as ``<export name>_<split>.npz``, the
-    export being each split's own), and the :class:`TrailerVOFit` of ``train``: what
+    (:func:`trailer_vo_increments` with ``cfg``, kept under ``cache`` as ``<export
+    name>_<split>.npz``, the export being each split's own, with ``_<method>`` appended for another
+    method than the default's), and the :class:`TrailerVOFit` of ``train``: what
     :func:`trailer_vo_baseline` needs. ``others`` may come from other exports than ``train`` (a
     faulted copy's val split, its mounts measured on the clean training split)."""
     import os
+
+    from dcap_jax.baselines import trailer_vo
 
     rotations = trailer_camera_rotations(train.root, "train")
     increments: dict[str, np.ndarray] = {}
@@ -672,7 +675,10 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
         # Named after the split's own export: a faulted copy's images (a blacked-out camera) must
         # never be read from the clean export's cache, which holds the same scene names.
         stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
-        increments.update(trailer_vo_increments(sp, rotations, cache=f"{stem}_{sp.name}.npz"))
+        # Each method its own file: one file rewritten by turns would be measured again every time.
+        tag = "" if cfg is None or cfg == trailer_vo.VOConfig() else f"_{cfg.method}" + (
+            "" if cfg.above_horizon_px is None else f"_sky{cfg.above_horizon_px:g}")
+        increments.update(trailer_vo_increments(sp, rotations, cfg, cache=f"{stem}_{sp.name}{tag}.npz"))
     return increments, fit_trailer_vo(train, increments)
 
 

@@ -37,7 +37,9 @@ except ImportError:  # pragma: no cover - opencv-python-headless is a dependency
     cv2 = None
 
 
-_METHODS = {"ransac": "RANSAC", "usac_accurate": "USAC_ACCURATE"}
+_METHODS = {"ransac": "RANSAC", "usac_accurate": "USAC_ACCURATE", "planar": None}
+METHODS = tuple(_METHODS)
+"""The two-view estimators :class:`VOConfig` takes (OpenCV's flag per essential-matrix method)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +54,14 @@ class VOConfig:
     ransac_px: float = 0.5  # RANSAC threshold on the essential matrix, pixels of the original image
     ransac_prob: float = 0.999
     # OpenCV's robust estimator of the essential matrix: "usac_accurate" (graph-cut RANSAC with
-    # local optimization) or "ransac" (the classic 5-point RANSAC, no refinement on the inliers).
+    # local optimization) or "ransac" (the classic 5-point RANSAC, no refinement on the inliers);
+    # or "planar" (:func:`planar_yaw`: yaw and heading of a planar motion, 2 degrees of freedom).
     method: str = "usac_accurate"
+    planar_max_yaw: float = 0.15  # rad per frame searched by "planar"
+    planar_max_heading: float = 0.3  # rad: the translation's direction off the body's x axis
+    # Keep only matches this many pixels above the principal point's row in both views (None: all):
+    # the level rear cameras' ground, lane lines included, lies below it.
+    above_horizon_px: float | None = None
 
     def validate(self) -> None:
         if self.upsample < 1 or self.max_features < 8 or self.min_matches < 5:
@@ -82,16 +90,21 @@ def keypoints(image: np.ndarray, cfg: VOConfig = VOConfig()) -> tuple[np.ndarray
     return np.float64([k.pt for k in kp]).reshape(-1, 2) / cfg.upsample, desc
 
 
-def _matches(feats_a, feats_b, cfg: VOConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """Ratio-tested SIFT matches ``(M, 2)`` pixels in a and b, or None when too few."""
+def _matches(feats_a, feats_b, cfg: VOConfig, K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ratio-tested SIFT matches ``(M, 2)`` pixels in a and b (above the horizon only, with
+    ``cfg.above_horizon_px`` and ``K``), or None when too few."""
     (pa, da), (pb, db) = feats_a, feats_b
     if da is None or db is None or len(pa) < cfg.min_matches or len(pb) < cfg.min_matches:
         return None
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
     good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < cfg.ratio * n.distance]
-    if len(good) < cfg.min_matches:
+    A, B = pa[[m.queryIdx for m in good]].reshape(-1, 2), pb[[m.trainIdx for m in good]].reshape(-1, 2)
+    if cfg.above_horizon_px is not None and K is not None:
+        keep = (A[:, 1] < K[1, 2] - cfg.above_horizon_px) & (B[:, 1] < K[1, 2] - cfg.above_horizon_px)
+        A, B = A[keep], B[keep]
+    if len(A) < cfg.min_matches:
         return None
-    return pa[[m.queryIdx for m in good]], pb[[m.trainIdx for m in good]]
+    return A, B
 
 
 def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig()) -> tuple[np.ndarray, int]:
@@ -105,11 +118,17 @@ def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig(
     not the refinement (USAC against the classic RANSAC: both short), not matches that stay still
     in the image (the trailer's own shadow; dropping those under 1 px of flow changed nothing), and
     a rotation-only model for the camera looking back along the motion recovered those clips but
-    locked onto the shadow on others (0.159 m against 0.129 m on validation, with RANSAC).
+    locked onto the shadow on others (0.159 m against 0.129 m on validation, with RANSAC). On the
+    open test towns the shortfall (0.58 of the yaw) comes from the ground's matches: with matches
+    above the horizon only (``VOConfig.above_horizon_px``) CAM_BACK sees 0.96 of it, but the sky
+    alone is sparse and noisy (the start fit 0.154 m against 0.087 m on val, so not the default;
+    ``docs/results.md``, table ``trailer_vo_variants_default_val``).
     """
     _require_cv2()
+    if cfg.method == "planar":
+        raise ValueError("relative_rotation estimates the essential matrix; method 'planar' is planar_yaw")
     fail = np.full(3, np.nan), 0
-    m = _matches(feats_a, feats_b, cfg)
+    m = _matches(feats_a, feats_b, cfg, K)
     if m is None:
         return fail
     A, B = m
@@ -127,6 +146,71 @@ def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig(
     return cv2.Rodrigues(R.T)[0][:, 0], int(n)
 
 
+def _rz(theta: np.ndarray) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(theta), np.ones_like(theta)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def _planar_cost(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray, alpha: np.ndarray, thr: float) -> np.ndarray:
+    """MSAC cost ``(len(theta), len(alpha))`` of the planar motions: yaw ``theta``, translation
+    ``(cos alpha, sin alpha, 0)``. Coplanarity of ``f_a``, ``R f_b`` and ``t``: the residual is
+    ``t . (f_a x R f_b)`` (unit bearings: about the epipolar angle), truncated at ``thr``."""
+    n = np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))  # (K, N, 3)
+    r = n[..., 0, None] * np.cos(alpha) + n[..., 1, None] * np.sin(alpha)  # (K, N, A)
+    return np.minimum(r**2, thr**2).sum(1)
+
+
+def planar_yaw(feats_a, feats_b, K: np.ndarray, R_body_cam: np.ndarray, cfg: VOConfig = VOConfig()
+               ) -> tuple[float, int]:
+    """Yaw of the body from view a to view b under planar motion, and the number of inlier matches
+    (NaN and 0 when the views do not match). ``feats_*``: :func:`keypoints`; ``K (3, 3)``;
+    ``R_body_cam (3, 3)`` the mount (body z up).
+
+    The body turns about its z axis by ``theta`` and moves in its xy plane along ``alpha``: two
+    degrees of freedom, where the essential matrix has five, and a pure rotation (standing still)
+    stays determined. Searched on a grid (coarse, then fine around the best yaw) with the MSAC cost
+    of :func:`_planar_cost` at ``ransac_px``, the heading within ``planar_max_heading`` of the
+    body's x axis either way; the yaw is refined by a parabola through the fine grid's best three
+    costs.
+
+    Tried against the shortfall of the essential matrix on turns (``python -m
+    experiments.trailer_vo_gain --method planar``, 2026-12-22): the median of the three cameras
+    saw 0.85 of the true yaw on val's turning frames against USAC's 0.94 (train 0.89 against
+    0.86), so it is not the default; the test towns' shortfall stays (0.53 against 0.58), hence
+    not a rotation-translation trade of the five-point estimate.
+    """
+    fail = float("nan"), 0
+    m = _matches(feats_a, feats_b, cfg, K)
+    if m is None:
+        return fail
+    Kinv = np.linalg.inv(np.asarray(K, np.float64))
+
+    def bearings(px):
+        f = np.c_[px, np.ones(len(px))] @ Kinv.T @ np.asarray(R_body_cam, np.float64).T
+        return f / np.linalg.norm(f, axis=1, keepdims=True)
+
+    fa, fb = bearings(m[0]), bearings(m[1])
+    thr = cfg.ransac_px / float(K[0, 0])
+    h = cfg.planar_max_heading
+    alpha = np.concatenate([np.linspace(-h, h, 31), np.pi + np.linspace(-h, h, 31)])
+    coarse = np.arange(-cfg.planar_max_yaw, cfg.planar_max_yaw + 1e-9, 0.005)
+    best = coarse[np.argmin(_planar_cost(fa, fb, coarse, alpha, thr).min(1))]
+    fine = best + np.arange(-0.006, 0.006 + 1e-9, 0.00025)
+    cost = _planar_cost(fa, fb, fine, alpha, thr).min(1)
+    k = int(np.clip(np.argmin(cost), 1, len(fine) - 2))
+    c0, c1, c2 = cost[k - 1 : k + 2]
+    step = fine[1] - fine[0]
+    denom = c0 - 2.0 * c1 + c2
+    theta = fine[k] + (0.5 * step * (c0 - c2) / denom if denom > 0 else 0.0)
+    a_best = alpha[np.argmin(_planar_cost(fa, fb, np.array([theta]), alpha, thr)[0])]
+    n = np.cross(fa, fb @ _rz(np.array(theta)).T)
+    n_in = int(np.sum(np.abs(n[:, 0] * np.cos(a_best) + n[:, 1] * np.sin(a_best)) < thr))
+    if n_in < cfg.min_matches:
+        return fail
+    return float(theta), n_in
+
+
 def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, R_body_cam: np.ndarray,
                           cfg: VOConfig = VOConfig()) -> np.ndarray:
     """Yaw of the body carrying a camera from each frame to the next: ``(T - 1,)`` rad, NaN where
@@ -139,8 +223,11 @@ def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, R_bod
     feats = [keypoints(im, cfg) for im in images]
     out = np.full(max(len(images) - 1, 0), np.nan)
     for i in range(len(out)):
-        rv, _ = relative_rotation(feats[i], feats[i + 1], K, cfg)
-        out[i] = (R_body_cam @ rv)[2]
+        if cfg.method == "planar":
+            out[i] = planar_yaw(feats[i], feats[i + 1], K, R_body_cam, cfg)[0]
+        else:
+            rv, _ = relative_rotation(feats[i], feats[i + 1], K, cfg)
+            out[i] = (R_body_cam @ rv)[2]
     return out
 
 

@@ -48,6 +48,30 @@ def test_relative_rotation_recovers_the_trailer_yaw(yaw):
     assert (R_TRAILER_BACK @ rv)[2] == pytest.approx(yaw, abs=1e-3)
 
 
+@pytest.mark.parametrize("yaw,forward", [(0.02, 0.6), (-0.015, 1.5), (0.08, 0.6), (0.02, 0.0)])
+def test_planar_yaw_recovers_the_trailer_yaw_and_a_pure_rotation(yaw, forward):
+    """The same oracle for the 2-degree-of-freedom planar model; standing still (a pure rotation)
+    leaves the essential matrix undetermined, not the planar yaw."""
+    a, b = _views(yaw, forward=forward)
+    cfg = trailer_vo.VOConfig(method="planar")
+    theta, n = trailer_vo.planar_yaw(a, b, K, R_TRAILER_BACK, cfg)
+    assert n >= cfg.min_matches and theta == pytest.approx(yaw, abs=1e-3)
+    if forward == 0.0:
+        assert np.isnan(trailer_vo.relative_rotation(a, b, K)[0]).all()
+    with pytest.raises(ValueError, match="planar_yaw"):
+        trailer_vo.relative_rotation(a, b, K, cfg)
+
+
+def test_above_horizon_keeps_only_matches_above_the_principal_row():
+    a, b = _views(0.02, forward=0.6)
+    cfg = trailer_vo.VOConfig(above_horizon_px=2.0)
+    kept = trailer_vo._matches(a, b, cfg, K)
+    assert kept is not None and np.all(kept[0][:, 1] < K[1, 2] - 2.0) and np.all(kept[1][:, 1] < K[1, 2] - 2.0)
+    assert len(kept[0]) < len(trailer_vo._matches(a, b, trailer_vo.VOConfig(), K)[0])
+    rv, _ = trailer_vo.relative_rotation(a, b, K, cfg)
+    assert (R_TRAILER_BACK @ rv)[2] == pytest.approx(0.02, abs=2e-3)
+
+
 def test_relative_rotation_fails_softly_without_matches():
     a, _ = _views(0.01, 0.5)
     rv, n = trailer_vo.relative_rotation(a, (a[0][:3], a[1][:3]), K)
