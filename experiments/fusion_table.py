@@ -166,13 +166,8 @@ def increment_diagnostics(sp: runner.Split, increments: dict, meas_std: float) -
     than 10 mrad a frame, the residual RMS (mrad) and the share beyond 5 ``meas_std`` (the gate)."""
     from dcap_jax.baselines import trailer_vo
 
-    meas, true = [], []
-    for s in sp.scenes:
-        T_g = sp.index.T_global_tractor[s.rows]
-        yaw = np.unwrap(np.arctan2(T_g[:, 1, 0], T_g[:, 0, 0]))
-        true.append(np.diff(yaw - np.asarray(s.articulation)))
-        meas.append(trailer_vo.trailer_yaw_increments(increments[s.name]))
-    m, t = np.concatenate(meas), np.concatenate(true)
+    m = np.concatenate([trailer_vo.trailer_yaw_increments(increments[s.name]) for s in sp.scenes])
+    t = np.concatenate([runner.true_trailer_yaw_increments(sp, s) for s in sp.scenes])
     ok = np.isfinite(m)
     m, t = m[ok], t[ok]
     turn = np.abs(t) > 0.01

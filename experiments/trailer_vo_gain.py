@@ -7,7 +7,7 @@ prints the median of (camera yaw increment / true trailer yaw increment) per tra
 for their median (what :func:`dcap_jax.baselines.trailer_vo.trailer_yaw_increments` passes on),
 with the share of those frames each camera measured. The increments are those of
 ``experiments.pose_table --trailer-vo`` (cached under ``runs/trailer_vo``); the true increments
-come from the export's articulation through :func:`hitch.trailer_yaw_change`. A diagnostic: it fits
+are :func:`runner.true_trailer_yaw_increments` (the export's poses). A diagnostic: it fits
 nothing. Expect about 0.8-0.9 on train, 0.9-1.0 on val and about 0.5-0.6 on every camera of test
 (2-core CPU, 2026-12-22; the increments measured in about 5 min when not cached).
 """
@@ -16,23 +16,18 @@ from __future__ import annotations
 
 import argparse
 
-import jax.numpy as jnp
 import numpy as np
 
 from dcap_jax import data as dcap_data
 from dcap_jax import metrics
-from dcap_jax.baselines import hitch, runner, trailer_vo
+from dcap_jax.baselines import runner, trailer_vo
 from dcap_jax.stt4at import rig
 
 
 def gains(split: runner.Split, increments: dict[str, np.ndarray], min_turn: float) -> dict[str, tuple[float, float]]:
     """``{camera or "median of three": (median gain, share of turning frames measured)}``."""
-    meas, true = [], []
-    for s in split.scenes:
-        meas.append(np.asarray(increments[s.name], np.float64))
-        true.append(np.asarray(hitch.trailer_yaw_change(jnp.asarray(s.yaw_rate, jnp.float32),
-                                                        jnp.asarray(s.articulation, jnp.float32), s.dt)))
-    M, tr = np.concatenate(meas, 1), np.concatenate(true)
+    M = np.concatenate([np.asarray(increments[s.name], np.float64) for s in split.scenes], 1)
+    tr = np.concatenate([runner.true_trailer_yaw_increments(split, s) for s in split.scenes])
     turning = np.abs(tr) > min_turn
     if not turning.any():
         raise ValueError(f"split {split.name!r} has no frame turning by more than {min_turn} rad")

@@ -615,6 +615,14 @@ def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=No
     return out
 
 
+def true_trailer_yaw_increments(split: Split, scene: SceneData) -> np.ndarray:
+    """The trailer's true yaw change from each frame of ``scene`` to the next, ``(T - 1,)`` rad:
+    the export's tractor yaw minus the articulation, differenced (what the trailer cameras'
+    increments measure; no odometry in it)."""
+    T_g = split.index.T_global_tractor[scene.rows]
+    return np.diff(np.unwrap(np.arctan2(T_g[:, 1, 0], T_g[:, 0, 0])) - np.asarray(scene.articulation))
+
+
 _vo_jit = jax.jit(hitch.start_from_trailer_yaw, static_argnames=("dt", "grid"))
 _kinematics_jit = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
 

@@ -90,16 +90,16 @@ def keypoints(image: np.ndarray, cfg: VOConfig = VOConfig()) -> tuple[np.ndarray
     return np.float64([k.pt for k in kp]).reshape(-1, 2) / cfg.upsample, desc
 
 
-def _matches(feats_a, feats_b, cfg: VOConfig, K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """Ratio-tested SIFT matches ``(M, 2)`` pixels in a and b (above the horizon only, with
-    ``cfg.above_horizon_px`` and ``K``), or None when too few."""
+def _matches(feats_a, feats_b, cfg: VOConfig, K: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ratio-tested SIFT matches ``(M, 2)`` pixels in a and b (with ``cfg.above_horizon_px``, only
+    those above ``K``'s principal row), or None when too few."""
     (pa, da), (pb, db) = feats_a, feats_b
     if da is None or db is None or len(pa) < cfg.min_matches or len(pb) < cfg.min_matches:
         return None
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(da, db, k=2)
     good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < cfg.ratio * n.distance]
     A, B = pa[[m.queryIdx for m in good]].reshape(-1, 2), pb[[m.trainIdx for m in good]].reshape(-1, 2)
-    if cfg.above_horizon_px is not None and K is not None:
+    if cfg.above_horizon_px is not None:
         keep = (A[:, 1] < K[1, 2] - cfg.above_horizon_px) & (B[:, 1] < K[1, 2] - cfg.above_horizon_px)
         A, B = A[keep], B[keep]
     if len(A) < cfg.min_matches:
@@ -176,8 +176,8 @@ def planar_yaw(feats_a, feats_b, K: np.ndarray, R_body_cam: np.ndarray, cfg: VOC
 
     Tried against the shortfall of the essential matrix on turns (``python -m
     experiments.trailer_vo_gain --method planar``, 2026-12-22): the median of the three cameras
-    saw 0.85 of the true yaw on val's turning frames against USAC's 0.94 (train 0.89 against
-    0.86), so it is not the default; the test towns' shortfall stays (0.53 against 0.58), hence
+    saw 0.85 of the true yaw on val's turning frames against USAC's 0.94 (train 0.90 against
+    0.87), so it is not the default; the test towns' shortfall stays (0.53 against 0.58), hence
     not a rotation-translation trade of the five-point estimate.
     """
     fail = float("nan"), 0

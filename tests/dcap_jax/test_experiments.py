@@ -511,8 +511,7 @@ def test_trailer_vo_gain_reads_each_cameras_share_of_the_true_yaw(splits):
     from experiments import trailer_vo_gain
 
     _, val = splits
-    true = {s.name: np.asarray(hitch.trailer_yaw_change(jnp.float32(s.yaw_rate), jnp.float32(s.articulation), s.dt))
-            for s in val.scenes}
+    true = {s.name: runner.true_trailer_yaw_increments(val, s) for s in val.scenes}
     claimed = {n: np.stack([0.5 * d, 0.9 * d, np.where(np.arange(d.size) % 2, np.nan, d)]) for n, d in true.items()}
     g = trailer_vo_gain.gains(val, claimed, min_turn=1e-4)
     assert g["CAM_BACK"][0] == pytest.approx(0.5) and g["CAM_BACK_LEFT"][0] == pytest.approx(0.9)
