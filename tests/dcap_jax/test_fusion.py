@@ -71,6 +71,29 @@ def _dT(T_pred, T_gt):
     return np.linalg.norm(np.asarray(T_pred)[:, :3, 3] - np.asarray(T_gt)[:, :3, 3], axis=-1)
 
 
+def _no_unit(T: int) -> GnssImu:
+    """A GNSS-IMU unit without a single fix (NaN rows are no fix, as in ``fuse``'s docstring)."""
+    return GnssImu(position=jnp.full((T, 3), jnp.nan, jnp.float32), heading=jnp.full(T, jnp.nan, jnp.float32),
+                   gyro=jnp.zeros((T, 3), jnp.float32))
+
+
+def _sources(T: int, noise=None, *, tractor=None, trailer=None, dcap_pose=None, dcap_cov=None, trailer_yaw=None):
+    """``fusion.fuse``'s keyword arguments with every source passed, a missing one as NaN (no report),
+    and the noise explicit: one compiled program for nearly every test here (jit keys on which
+    arguments are None and on whether the noise is passed; a default is baked in). Odometry alone
+    runs the None path, and the trailer-yaw test checks that it is the filter NaN sources give."""
+    return dict(noise=fusion.FusionNoise() if noise is None else noise,
+                tractor=_no_unit(T) if tractor is None else tractor,
+                trailer=_no_unit(T) if trailer is None else trailer,
+                dcap_pose=jnp.full((T, 4, 4), jnp.nan, jnp.float32) if dcap_pose is None else dcap_pose,
+                dcap_cov=jnp.full((T, 6), jnp.nan, jnp.float32) if dcap_cov is None else dcap_cov,
+                trailer_yaw=jnp.full(T, jnp.nan, jnp.float32) if trailer_yaw is None else trailer_yaw)
+
+
+def _fuse(speed, yaw_rate, geom, noise=None, **sources):
+    return fusion.fuse_jit(speed, yaw_rate, geom, **_sources(speed.shape[0], noise, **sources), dt=DT)
+
+
 def test_gated_ekf_matches_filterpy_sequential_updates():
     filterpy = pytest.importorskip("filterpy.kalman")
     rng = np.random.default_rng(3)
@@ -107,8 +130,8 @@ def test_gated_ekf_matches_filterpy_sequential_updates():
 
 def test_fused_tracks_truth_better_than_odometry_alone():
     geom, truth, speed, yaw_rate, tractor, trailer = _scene()
-    out = fusion.fuse_jit(speed, yaw_rate, geom, tractor=tractor, trailer=trailer, dt=DT)
-    odo = fusion.fuse_jit(speed, yaw_rate, geom, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, tractor=tractor, trailer=trailer)
+    odo = fusion.fuse_jit(speed, yaw_rate, geom, dt=DT)  # the None path (every source left out)
     settled = slice(20, None)
     err = _dT(out.T_front_rear, truth["T_front_rear"])[settled]
     assert err.mean() < 0.05, err.mean()
@@ -126,9 +149,8 @@ def test_gate_rejects_planted_multipath_jump():
     jump = slice(30, 42)
     pos = trailer.position.at[jump, 0].add(3.0).at[jump, 1].add(-2.0)
     bad = GnssImu(position=pos, heading=trailer.heading, gyro=trailer.gyro)
-    out = fusion.fuse_jit(speed, yaw_rate, geom, tractor=tractor, trailer=bad, dt=DT)
-    ungated = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(gate_gnss=jnp.inf), tractor=tractor,
-                              trailer=bad, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, tractor=tractor, trailer=bad)
+    ungated = _fuse(speed, yaw_rate, geom, fusion.FusionNoise(gate_gnss=jnp.inf), tractor=tractor, trailer=bad)
     assert bool(jnp.all(out.rejected[jump, 1]))
     assert not bool(jnp.any(out.rejected[jump, 0]))
     err = _dT(out.T_front_rear, truth["T_front_rear"])[jump]
@@ -145,14 +167,13 @@ def test_outage_grows_covariance_and_sets_held_flag():
                        heading=u.heading.at[out_win].set(jnp.nan), gyro=u.gyro)
 
     # GNSS out: odometry carries the estimate; the trace of P grows during the outage.
-    out = fusion.fuse_jit(speed, yaw_rate, geom, tractor=nan_unit(tractor), trailer=nan_unit(trailer), dt=DT)
+    out = _fuse(speed, yaw_rate, geom, tractor=nan_unit(tractor), trailer=nan_unit(trailer))
     trace = np.trace(np.asarray(out.P)[:, :2, :2], axis1=1, axis2=2)
     assert np.all(np.diff(trace[out_win]) > 0)
     assert not bool(jnp.any(out.held)) and not bool(jnp.any(out.used[out_win, 1:]))
     assert bool(jnp.all(jnp.isfinite(out.T_front_rear)))
     # Odometry out as well: nothing valid, the estimate is held and flagged, P(beta) keeps growing.
-    held = fusion.fuse_jit(speed.at[out_win].set(jnp.nan), yaw_rate, geom, tractor=nan_unit(tractor),
-                           trailer=nan_unit(trailer), dt=DT)
+    held = _fuse(speed.at[out_win].set(jnp.nan), yaw_rate, geom, tractor=nan_unit(tractor), trailer=nan_unit(trailer))
     assert bool(jnp.all(held.held[out_win])) and not bool(jnp.any(held.held[:25]))
     x = np.asarray(held.x)
     np.testing.assert_allclose(x[out_win][1:, fusion.BETA], x[24, fusion.BETA], atol=1e-6)
@@ -175,7 +196,7 @@ def test_dcap_update_uses_its_covariance_and_pitch():
     T_meas = jax.vmap(lambda Tg, e: Tg @ geo.se3(geo.quat_to_mat(geo.axis_angle_to_quat(e[3:])), jnp.zeros(3))
                       .at[:3, 3].add(e[:3]))(T_gt, jnp.asarray(noise, jnp.float32))
     var = jnp.broadcast_to(jnp.asarray([0.05**2] * 3 + [0.005**2] * 3, jnp.float32), (T, 6))
-    out = fusion.fuse_jit(speed, yaw_rate, geom, dcap_pose=T_meas, dcap_cov=var, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, dcap_pose=T_meas, dcap_cov=var)
     err = _dT(out.T_front_rear, T_gt)[20:]
     assert err.mean() < 0.6 * _dT(T_meas, T_gt)[20:].mean()
     assert abs(float(out.x[-1, fusion.PITCH]) - 0.05) < 0.01
@@ -196,10 +217,12 @@ def test_vmap_over_scenes_equals_loop():
 
     speed, yaw_rate = stack(*[s[2] for s in scenes]), stack(*[s[3] for s in scenes])
     tractor, trailer = stack(*[s[4] for s in scenes]), stack(*[s[5] for s in scenes])
-    batched = jax.jit(jax.vmap(lambda v, w, a, b: fusion.fuse(v, w, geom, tractor=a, trailer=b, dt=DT)))(
+    T = speed.shape[1]
+    batched = jax.jit(jax.vmap(
+        lambda v, w, a, b: fusion.fuse(v, w, geom, **_sources(T, tractor=a, trailer=b), dt=DT)))(
         speed, yaw_rate, tractor, trailer)
     for i, s in enumerate(scenes):
-        one = fusion.fuse_jit(s[2], s[3], geom, tractor=s[4], trailer=s[5], dt=DT)
+        one = _fuse(s[2], s[3], geom, tractor=s[4], trailer=s[5])
         np.testing.assert_allclose(np.asarray(batched.x[i]), np.asarray(one.x), rtol=1e-4, atol=1e-4)
         np.testing.assert_array_equal(np.asarray(batched.used[i]), np.asarray(one.used))
 
@@ -238,8 +261,7 @@ def test_first_fix_far_from_the_prior_is_accepted():
     # Mid U-turn at the first frame: 0.8 rad of articulation against the prior's 0 +- 0.4. The
     # antenna's arc is far from its tangent there; the iterated update must still take the fix.
     geom, _, speed, yaw_rate, tractor, trailer = _scene(seed=4, beta0=0.8, turn=0.3)
-    out = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(beta_std=0.4), tractor=tractor,
-                          trailer=trailer, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, fusion.FusionNoise(beta_std=0.4), tractor=tractor, trailer=trailer)
     assert not bool(jnp.any(out.rejected))
     assert abs(float(out.x[0, fusion.BETA]) - 0.8) < 0.1
     # The plain EKF (one linearization) calls the same fix an outlier.
@@ -267,18 +289,16 @@ def test_dcap_outlier_is_gated_and_a_dark_rear_camera_downweights_it():
     var = jnp.broadcast_to(jnp.asarray([0.03**2] * 3 + [0.003**2] * 3, jnp.float32), (T, 6))
     bad = slice(40, 45)
     T_meas = T_gt.at[bad, :3, 3].add(jnp.array([1.5, 0.0, 0.5]))  # what a blinded rear camera might give
-    out = fusion.fuse_jit(speed, yaw_rate, geom, tractor=tractor, trailer=trailer, dcap_pose=T_meas,
-                          dcap_cov=var, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, tractor=tractor, trailer=trailer, dcap_pose=T_meas, dcap_cov=var)
     assert bool(jnp.all(out.rejected[bad, 2])) and not bool(jnp.any(out.rejected[20:40, 2]))
     assert _dT(out.T_front_rear, truth["T_front_rear"])[bad].max() < 0.1
     # Without the gate, the down-weighting from camera_health alone keeps the estimate near the truth.
     ok = jnp.ones((T, 6), bool).at[bad, 3].set(False)
     weighted = var * fusion.dcap_covariance_weight(ok)[:, None]
     no_gate = fusion.FusionNoise(gate_dcap=jnp.inf)
-    down = fusion.fuse_jit(speed, yaw_rate, geom, no_gate, tractor=tractor, trailer=trailer, dcap_pose=T_meas,
-                           dcap_cov=weighted, dt=DT)
-    raw = fusion.fuse_jit(speed, yaw_rate, geom, no_gate, tractor=tractor, trailer=trailer, dcap_pose=T_meas,
-                          dcap_cov=var, dt=DT)
+    down = _fuse(speed, yaw_rate, geom, no_gate, tractor=tractor, trailer=trailer, dcap_pose=T_meas,
+                 dcap_cov=weighted)
+    raw = _fuse(speed, yaw_rate, geom, no_gate, tractor=tractor, trailer=trailer, dcap_pose=T_meas, dcap_cov=var)
     e_down = _dT(down.T_front_rear, truth["T_front_rear"])[bad].max()
     e_raw = _dT(raw.T_front_rear, truth["T_front_rear"])[bad].max()
     assert e_down < 0.25 * e_raw, (e_down, e_raw)
@@ -314,14 +334,14 @@ def test_dcap_error_state_absorbs_a_constant_offset():
     var = jnp.broadcast_to(jnp.asarray([0.2**2] * 3 + [0.01**2] * 3, jnp.float32), (T, 6))
     white = fusion.FusionNoise(gate_dcap=jnp.inf)
     gm = white.replace(dcap_corr=(0.95,) * 6, dcap_tau=(100.0,) * 6)
-    kw = dict(tractor=tractor, trailer=trailer, dcap_pose=T_meas, dcap_cov=var, dt=DT)
+    kw = dict(tractor=tractor, trailer=trailer, dcap_pose=T_meas, dcap_cov=var)
 
     def lateral_err(out):  # CAM_BACK's sideways error in CAM_FRONT, where the offset was planted
         return float(np.mean(np.abs(np.asarray(out.T_front_rear[20:, 0, 3] - T_gt[20:, 0, 3]))))
 
-    out = fusion.fuse_jit(speed, yaw_rate, geom, gm, **kw)
-    plain = fusion.fuse_jit(speed, yaw_rate, geom, white, **kw)
-    gnss_only = lateral_err(fusion.fuse_jit(speed, yaw_rate, geom, white, tractor=tractor, trailer=trailer, dt=DT))
+    out = _fuse(speed, yaw_rate, geom, gm, **kw)
+    plain = _fuse(speed, yaw_rate, geom, white, **kw)
+    gnss_only = lateral_err(_fuse(speed, yaw_rate, geom, white, tractor=tractor, trailer=trailer))
     assert lateral_err(out) < 0.8 * lateral_err(plain), (lateral_err(out), lateral_err(plain))
     assert lateral_err(out) < 1.5 * gnss_only, (lateral_err(out), gnss_only)
     np.testing.assert_allclose(np.asarray(out.x[20:, fusion.DCAP_ERR][:, 0]), 0.6, atol=0.05)
@@ -360,10 +380,8 @@ def test_trailer_yaw_pins_the_articulation_without_gnss():
     clip; the trailer cameras' yaw increments (0.5 mrad noise) pull it to the truth in a few frames."""
     geom, truth, speed, yaw_rate, _, _ = _scene(seed=6, beta0=0.3)
     T = speed.shape[0]
-    # The noise passed explicitly in every call with increments: one compiled program for these
-    # two tests (jit keys on the arguments passed; a default is baked in).
-    out = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=_trailer_yaw(truth, 5e-4), dt=DT)
-    odo = fusion.fuse_jit(speed, yaw_rate, geom, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, trailer_yaw=_trailer_yaw(truth, 5e-4))
+    odo = fusion.fuse_jit(speed, yaw_rate, geom, dt=DT)  # the None path (every source left out)
     settled = slice(10, None)
 
     def beta_err(o):
@@ -375,11 +393,12 @@ def test_trailer_yaw_pins_the_articulation_without_gnss():
     assert err[settled].mean() < 0.3 * err_odo[settled].mean(), (err[settled].mean(), err_odo[settled].mean())
     # Frame 0 has no interval to measure; every later increment is used.
     assert not bool(out.used[0, 4]) and bool(jnp.all(out.used[1:, 4])) and not bool(jnp.any(out.rejected[:, 3]))
-    # NaN increments are no report: the same filter as without them.
-    nan = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=jnp.full(T, jnp.nan, jnp.float32),
-                          dt=DT)
+    # NaN increments (and NaN for every other source) are no report: the same filter as without them.
+    nan = _fuse(speed, yaw_rate, geom, trailer_yaw=jnp.full(T, jnp.nan, jnp.float32))
     np.testing.assert_allclose(np.asarray(nan.x), np.asarray(odo.x), rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(nan.P), np.asarray(odo.P), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(nan.used), np.asarray(odo.used))
+    np.testing.assert_array_equal(np.asarray(nan.rejected), np.asarray(odo.rejected))
     assert not bool(jnp.any(nan.used[:, 4])) and not bool(jnp.any(nan.rejected[:, 3]))
     assert bool(jnp.all(jnp.isnan(nan.nis[:, 3])))
 
@@ -388,9 +407,8 @@ def test_trailer_yaw_outlier_is_gated():
     geom, truth, speed, yaw_rate, _, _ = _scene(seed=6, beta0=0.3)
     bad = slice(30, 33)
     planted = _trailer_yaw(truth, 5e-4).at[bad].add(0.05)  # a mismatched image pair: 50 sigma
-    out = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(), trailer_yaw=planted, dt=DT)
-    ungated = fusion.fuse_jit(speed, yaw_rate, geom, fusion.FusionNoise(gate_trailer_yaw=jnp.inf),
-                              trailer_yaw=planted, dt=DT)
+    out = _fuse(speed, yaw_rate, geom, trailer_yaw=planted)
+    ungated = _fuse(speed, yaw_rate, geom, fusion.FusionNoise(gate_trailer_yaw=jnp.inf), trailer_yaw=planted)
     rejected = np.asarray(out.rejected[:, 3])
     assert rejected[bad].all() and rejected.sum() == 3, np.flatnonzero(rejected)
     assert not bool(jnp.any(out.used[bad, 4])) and bool(jnp.all(out.used[bad, 0]))
