@@ -114,6 +114,13 @@ def articulation_rate(beta: jax.Array, v: jax.Array, yaw_rate: jax.Array, geom: 
     return _rate(beta, v, yaw_rate, geom.hitch_offset, geom.trailer_wheelbase)
 
 
+def trailer_axle_speed(beta: jax.Array, v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
+    """The trailer axle's forward speed: the kingpin's velocity ``(v, -M w)`` in the tractor frame
+    along the trailer's heading, ``v cos b + M w sin b`` (its sideways part turns the trailer,
+    :func:`articulation_rate`)."""
+    return v * jnp.cos(beta) + geom.hitch_offset * yaw_rate * jnp.sin(beta)
+
+
 def steady_state_articulation(v: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry) -> jax.Array:
     """The articulation at which the hitch model holds still on a curve of curvature ``yaw_rate / v``:
     ``v sin b - M w cos b = L2 w`` (:func:`articulation_rate` = 0), i.e.

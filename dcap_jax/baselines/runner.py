@@ -552,10 +552,11 @@ class TrailerVOFit:
     meas_std: float  # rad per frame
 
 
-def trailer_camera_rotations(root: str, split: str = "train") -> dict[str, np.ndarray]:
-    """``{trailer type: R_trailer_cam (3, 3, 3)}``: the rotation of each trailer camera
-    (``rig.TRAILER_CAMS`` order) in the trailer frame, measured on the first frame of the first
-    scene of ``split`` of that type, as a workshop measures the mounts once."""
+def trailer_camera_mounts(root: str, split: str = "train") -> dict[str, np.ndarray]:
+    """``{trailer type: T_trailer_cam (3, 4, 4)}``: the mount of each trailer camera
+    (``rig.TRAILER_CAMS`` order) in the trailer frame (origin the trailer axle's centre on the
+    ground), measured on the first frame of the first scene of ``split`` of that type, as a
+    workshop measures the mounts once."""
     from dcap_jax import data
     from dcap_jax.stt4at import rig
 
@@ -568,21 +569,36 @@ def trailer_camera_rotations(root: str, split: str = "train") -> dict[str, np.nd
             continue
         row = int(np.flatnonzero(index.scene_index == index.scene_names.index(name))[0])
         T_tractor_trailer = np.linalg.solve(index.T_global_tractor[row], _pose(trailer_of[tokens_of(name)[0]]))
-        out[tt] = np.stack([np.linalg.solve(T_tractor_trailer, index.T_tractor_cam[row, c])[:3, :3]
-                            for c in rig.TRAILER_CAMS])
+        out[tt] = np.stack([np.linalg.solve(T_tractor_trailer, index.T_tractor_cam[row, c]) for c in rig.TRAILER_CAMS])
     if not out:
         raise ValueError(f"{root}: split {split!r} has no scenes to measure the trailer cameras on")
     return out
 
 
-def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=None,
-                          cache: str | None = None) -> dict[str, np.ndarray]:
+def trailer_axle_travel(s: SceneData, start_shrink: float) -> np.ndarray:
+    """``(T - 1,)`` m the trailer axle covers from each frame to the next, from the odometry alone:
+    :func:`hitch.trailer_axle_speed` along the articulation of the GNSS-free kinematics (started at
+    ``start_shrink`` times the steady state, :func:`fit_start_shrink`), trapezoidal. On a U-turn the
+    axle covers half the tractor's distance or less; the error of that articulation (tenths of a
+    radian at worst) moves the travel by its sine."""
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    v, w = f32(s.speed), f32(s.yaw_rate)
+    beta = _kinematics_jit(v, w, s.geometry, dt=s.dt,
+                           beta0=hitch.steady_state_start(v[0], w[0], s.geometry, f32(start_shrink)))
+    v2 = np.asarray(hitch.trailer_axle_speed(beta, v, w, s.geometry), np.float64)
+    return 0.5 * (v2[:-1] + v2[1:]) * s.dt
+
+
+def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
+                          cache: str | None = None, start_shrink: float = 0.0) -> dict[str, np.ndarray]:
     """``{scene: (3, T - 1)}``: each trailer camera's yaw increments (:mod:`trailer_vo`) per scene.
 
-    ``rotations``: :func:`trailer_camera_rotations` of the training split (the nearest trailer type
-    stands in for one it lacks). ``cache``: an ``.npz`` that keeps the increments between runs (a
-    few seconds of OpenCV per scene): scenes it holds, written with the same ``cfg``, are read back,
-    the others measured, and the file rewritten with all of them (temporary file, then rename).
+    ``mounts``: :func:`trailer_camera_mounts` of the training split (the nearest trailer type
+    stands in for one it lacks). The travel between frames that the "nonholonomic" method needs is
+    :func:`trailer_axle_travel` with ``start_shrink``. ``cache``: an ``.npz`` that keeps the
+    increments between runs (a few seconds of OpenCV per scene): scenes it holds, written with the
+    same ``cfg``, are read back, the others measured, and the file rewritten with all of them
+    (temporary file, then rename).
     """
     import os
 
@@ -590,7 +606,7 @@ def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=No
     from dcap_jax.stt4at import rig
 
     cfg = cfg or trailer_vo.VOConfig()
-    key = repr(cfg)
+    key = repr(cfg) + (f", travel start_shrink={start_shrink!r}" if cfg.method == "nonholonomic" else "")
     have: dict[str, np.ndarray] = {}
     if cache and os.path.isfile(cache):
         with np.load(cache, allow_pickle=False) as z:
@@ -602,11 +618,12 @@ def trailer_vo_increments(split: Split, rotations: dict[str, np.ndarray], cfg=No
             out[s.name] = have[s.name]
             continue
         cams = list(rig.TRAILER_CAMS)
-        R = rotations.get(s.trailer_type)
-        if R is None:
-            R = rotations[nearest_trailer_type(s.trailer_type, rotations)]
+        T_mount = mounts.get(s.trailer_type)
+        if T_mount is None:
+            T_mount = mounts[nearest_trailer_type(s.trailer_type, mounts)]
         out[s.name] = trailer_vo.scene_camera_increments(split.index.image_paths[s.rows][:, cams],
-                                                         split.index.K[s.rows[0]][cams], R, cfg)
+                                                         split.index.K[s.rows[0]][cams], T_mount, cfg,
+                                                         travel=trailer_axle_travel(s, start_shrink))
     if cache and set(out) - set(have):
         os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
         tmp = f"{cache}.tmp.npz"
@@ -677,7 +694,8 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
 
     from dcap_jax.baselines import trailer_vo
 
-    rotations = trailer_camera_rotations(train.root, "train")
+    mounts = trailer_camera_mounts(train.root, "train")
+    shrink = fit_start_shrink(train)
     increments: dict[str, np.ndarray] = {}
     for sp in (train, *others):
         # Named after the split's own export: a faulted copy's images (a blacked-out camera) must
@@ -686,7 +704,8 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
         # Each method its own file: one file rewritten by turns would be measured again every time.
         tag = "" if cfg is None or cfg == trailer_vo.VOConfig() else f"_{cfg.method}" + (
             "" if cfg.above_horizon_px is None else f"_sky{cfg.above_horizon_px:g}")
-        increments.update(trailer_vo_increments(sp, rotations, cfg, cache=f"{stem}_{sp.name}{tag}.npz"))
+        increments.update(trailer_vo_increments(sp, mounts, cfg, cache=f"{stem}_{sp.name}{tag}.npz",
+                                                start_shrink=shrink))
     return increments, fit_trailer_vo(train, increments)
 
 

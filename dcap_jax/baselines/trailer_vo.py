@@ -37,7 +37,7 @@ except ImportError:  # pragma: no cover - opencv-python-headless is a dependency
     cv2 = None
 
 
-_METHODS = {"ransac": "RANSAC", "usac_accurate": "USAC_ACCURATE", "planar": None}
+_METHODS = {"ransac": "RANSAC", "usac_accurate": "USAC_ACCURATE", "planar": None, "nonholonomic": None}
 METHODS = tuple(_METHODS)
 """The two-view estimators :class:`VOConfig` takes (OpenCV's flag per essential-matrix method)."""
 
@@ -55,7 +55,9 @@ class VOConfig:
     ransac_prob: float = 0.999
     # OpenCV's robust estimator of the essential matrix: "usac_accurate" (graph-cut RANSAC with
     # local optimization) or "ransac" (the classic 5-point RANSAC, no refinement on the inliers);
-    # or "planar" (:func:`planar_yaw`: yaw and heading of a planar motion, 2 degrees of freedom).
+    # or "planar" (:func:`planar_yaw`: yaw and heading of a planar motion, 2 degrees of freedom), or
+    # "nonholonomic" (:func:`nonholonomic_yaw`: the yaw alone, the translation following from it and the
+    # odometry's travel through the trailer's axle, 1 degree of freedom).
     method: str = "usac_accurate"
     planar_max_yaw: float = 0.15  # rad per frame searched by "planar"
     planar_max_heading: float = 0.3  # rad: the translation's direction off the body's x axis
@@ -125,8 +127,9 @@ def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig(
     ``docs/results.md``, table ``trailer_vo_variants_default_val``).
     """
     _require_cv2()
-    if cfg.method == "planar":
-        raise ValueError("relative_rotation estimates the essential matrix; method 'planar' is planar_yaw")
+    if cfg.method in ("planar", "nonholonomic"):
+        raise ValueError(f"relative_rotation estimates the essential matrix; method {cfg.method!r} is "
+                         f"{cfg.method}_yaw")
     fail = np.full(3, np.nan), 0
     m = _matches(feats_a, feats_b, cfg, K)
     if m is None:
@@ -152,13 +155,32 @@ def _rz(theta: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def _planar_cost(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray, alpha: np.ndarray, thr: float) -> np.ndarray:
-    """MSAC cost ``(len(theta), len(alpha))`` of the planar motions: yaw ``theta``, translation
-    ``(cos alpha, sin alpha, 0)``. Coplanarity of ``f_a``, ``R f_b`` and ``t``: the residual is
-    ``t . (f_a x R f_b)`` (unit bearings: about the epipolar angle), truncated at ``thr``."""
+def _planar_cost(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray, t: np.ndarray, thr: float) -> np.ndarray:
+    """MSAC cost ``(len(theta), A)`` of planar motions: yaw ``theta (K,)`` and unit translations ``t``
+    ``(K or 1, A, 3)`` (per yaw, or shared by all). Coplanarity of ``f_a``, ``R f_b`` and ``t``: the
+    residual is ``t . (f_a x R f_b)`` (unit bearings: about the epipolar angle), truncated at ``thr``."""
     n = np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))  # (K, N, 3)
-    r = n[..., 0, None] * np.cos(alpha) + n[..., 1, None] * np.sin(alpha)  # (K, N, A)
+    r = np.einsum("kni,kai->kna", n, np.broadcast_to(t, (len(theta), *t.shape[1:])))  # (K, N, A)
     return np.minimum(r**2, thr**2).sum(1)
+
+
+def _bearings(px: np.ndarray, K: np.ndarray, R_body_cam: np.ndarray) -> np.ndarray:
+    """Unit bearings ``(N, 3)`` in the body frame of pixels ``(N, 2)``."""
+    f = np.c_[px, np.ones(len(px))] @ np.linalg.inv(np.asarray(K, np.float64)).T @ np.asarray(R_body_cam, np.float64).T
+    return f / np.linalg.norm(f, axis=1, keepdims=True)
+
+
+def _grid_yaw(cost, max_yaw: float) -> float:
+    """The yaw minimizing ``cost(theta (K,)) -> (K,)``: a coarse grid over ``+-max_yaw``, a fine one
+    around its best, refined by a parabola through the fine grid's best three costs."""
+    coarse = np.arange(-max_yaw, max_yaw + 1e-9, 0.005)
+    best = coarse[np.argmin(cost(coarse))]
+    fine = best + np.arange(-0.006, 0.006 + 1e-9, 0.00025)
+    c = cost(fine)
+    k = int(np.clip(np.argmin(c), 1, len(fine) - 2))
+    c0, c1, c2 = c[k - 1 : k + 2]
+    denom = c0 - 2.0 * c1 + c2
+    return float(fine[k] + (0.5 * (fine[1] - fine[0]) * (c0 - c2) / denom if denom > 0 else 0.0))
 
 
 def planar_yaw(feats_a, feats_b, K: np.ndarray, R_body_cam: np.ndarray, cfg: VOConfig = VOConfig()
@@ -169,62 +191,112 @@ def planar_yaw(feats_a, feats_b, K: np.ndarray, R_body_cam: np.ndarray, cfg: VOC
 
     The body turns about its z axis by ``theta`` and moves in its xy plane along ``alpha``: two
     degrees of freedom, where the essential matrix has five, and a pure rotation (standing still)
-    stays determined. Searched on a grid (coarse, then fine around the best yaw) with the MSAC cost
-    of :func:`_planar_cost` at ``ransac_px``, the heading within ``planar_max_heading`` of the
-    body's x axis either way; the yaw is refined by a parabola through the fine grid's best three
-    costs.
+    stays determined. Searched on a grid (:func:`_grid_yaw`) with the MSAC cost of
+    :func:`_planar_cost` at ``ransac_px``, the heading within ``planar_max_heading`` of the body's
+    x axis either way.
 
     Tried against the shortfall of the essential matrix on turns (``python -m
     experiments.trailer_vo_gain --method planar``, 2026-12-22): the median of the three cameras
     saw 0.85 of the true yaw on val's turning frames against USAC's 0.94 (train 0.90 against
     0.87), so it is not the default; the test towns' shortfall stays (0.53 against 0.58), hence
-    not a rotation-translation trade of the five-point estimate.
+    not a rotation-translation trade of the five-point estimate alone: the free heading still
+    absorbs part of the rotation (:func:`nonholonomic_yaw` ties it to the yaw).
     """
     fail = float("nan"), 0
     m = _matches(feats_a, feats_b, cfg, K)
     if m is None:
         return fail
-    Kinv = np.linalg.inv(np.asarray(K, np.float64))
-
-    def bearings(px):
-        f = np.c_[px, np.ones(len(px))] @ Kinv.T @ np.asarray(R_body_cam, np.float64).T
-        return f / np.linalg.norm(f, axis=1, keepdims=True)
-
-    fa, fb = bearings(m[0]), bearings(m[1])
+    fa, fb = _bearings(m[0], K, R_body_cam), _bearings(m[1], K, R_body_cam)
     thr = cfg.ransac_px / float(K[0, 0])
     h = cfg.planar_max_heading
     alpha = np.concatenate([np.linspace(-h, h, 31), np.pi + np.linspace(-h, h, 31)])
-    coarse = np.arange(-cfg.planar_max_yaw, cfg.planar_max_yaw + 1e-9, 0.005)
-    best = coarse[np.argmin(_planar_cost(fa, fb, coarse, alpha, thr).min(1))]
-    fine = best + np.arange(-0.006, 0.006 + 1e-9, 0.00025)
-    cost = _planar_cost(fa, fb, fine, alpha, thr).min(1)
-    k = int(np.clip(np.argmin(cost), 1, len(fine) - 2))
-    c0, c1, c2 = cost[k - 1 : k + 2]
-    step = fine[1] - fine[0]
-    denom = c0 - 2.0 * c1 + c2
-    theta = fine[k] + (0.5 * step * (c0 - c2) / denom if denom > 0 else 0.0)
-    a_best = alpha[np.argmin(_planar_cost(fa, fb, np.array([theta]), alpha, thr)[0])]
-    n = np.cross(fa, fb @ _rz(np.array(theta)).T)
-    n_in = int(np.sum(np.abs(n[:, 0] * np.cos(a_best) + n[:, 1] * np.sin(a_best)) < thr))
-    if n_in < cfg.min_matches:
+    t = np.stack([np.cos(alpha), np.sin(alpha), np.zeros_like(alpha)], -1)[None]  # (1, A, 3)
+    theta = _grid_yaw(lambda th: _planar_cost(fa, fb, th, t, thr).min(1), cfg.planar_max_yaw)
+    t_best = t[0, np.argmin(_planar_cost(fa, fb, np.array([theta]), t, thr)[0])]
+    n_in = int(np.sum(np.abs(np.cross(fa, fb @ _rz(np.array(theta)).T) @ t_best) < thr))
+    return (theta, n_in) if n_in >= cfg.min_matches else fail
+
+
+def arc_displacement(theta: np.ndarray, travel: float, cam_in_body: np.ndarray) -> np.ndarray:
+    """Displacement ``(K, 3)`` m, in the body frame of the first view, of a camera at ``cam_in_body
+    (3,)`` when its body turns by ``theta (K,)`` while its non-holonomic point (the origin, an axle's
+    centre) travels ``travel`` m along a circular arc: the chord ``travel (cos theta/2, sin theta/2,
+    0)`` plus the camera's lever arm swung by the turn, ``(R_z(theta) - I) o``."""
+    theta = np.asarray(theta, np.float64)
+    o = np.asarray(cam_in_body, np.float64)
+    c, s_ = np.cos(theta), np.sin(theta)
+    return np.stack([travel * np.cos(theta / 2) + (c - 1.0) * o[0] - s_ * o[1],
+                     travel * np.sin(theta / 2) + s_ * o[0] + (c - 1.0) * o[1], np.zeros_like(theta)], -1)
+
+
+def _arc_residuals(fa, fb, theta: np.ndarray, travel: float, o: np.ndarray) -> np.ndarray:
+    """Epipolar residuals ``(K, N)`` (about the angle, rad) of the arc motions
+    :func:`arc_displacement`: ``t . (f_a x R f_b)`` as in :func:`_planar_cost`; where the camera does
+    not move (standing still) the epipolar plane is undefined and the residual is the pure
+    rotation's ``|f_a x R f_b|``."""
+    d = arc_displacement(theta, travel, o)
+    norm = np.linalg.norm(d, axis=-1, keepdims=True)
+    n = np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))  # (K, N, 3)
+    moving = norm > 1e-6
+    return np.where(moving, np.abs(np.einsum("kni,ki->kn", n, d / np.where(moving, norm, 1.0))),
+                    np.linalg.norm(n, axis=-1))
+
+
+def nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, travel: float,
+                     cfg: VOConfig = VOConfig()) -> tuple[float, int]:
+    """Yaw of a wheeled body from view a to view b, its translation tied to the yaw by the wheels,
+    and the number of inlier matches (NaN and 0 when the views do not match). ``feats_*``:
+    :func:`keypoints`; ``K (3, 3)``; ``T_body_cam (4, 4)`` the camera's mount in a body frame whose
+    origin is the non-holonomic point (the trailer frame: the trailer axle's centre on the ground, z
+    up); ``travel`` the distance that point covers between the views (m; negative reversing).
+
+    The trailer's axle cannot slip sideways, so between two frames it follows a circular arc and
+    the camera's translation is fixed by the yaw (:func:`arc_displacement`): one degree of freedom,
+    Scaramuzza's 1-point constraint for on-road vehicles (ICRA 2009) with the camera off the axle.
+    Behind a trailer the cameras look along the motion at a near-planar, distant scene, where a
+    free translation trades sideways motion for rotation: the essential matrix (5 degrees of
+    freedom) and the free heading of :func:`planar_yaw` give up part of the yaw there. The travel
+    comes from the tractor's wheel odometry (the trailer axle covers slightly less on a turn); a
+    10 % error in it tilts the translation by under 0.02 rad for a camera 3 m behind the axle. The
+    yaw is searched on :func:`_grid_yaw` with the MSAC cost of :func:`_arc_residuals` at ``ransac_px``.
+    """
+    fail = float("nan"), 0
+    m = _matches(feats_a, feats_b, cfg, K)
+    if m is None:
         return fail
-    return float(theta), n_in
+    T_body_cam = np.asarray(T_body_cam, np.float64)
+    fa, fb = _bearings(m[0], K, T_body_cam[:3, :3]), _bearings(m[1], K, T_body_cam[:3, :3])
+    thr = cfg.ransac_px / float(K[0, 0])
+    o = T_body_cam[:3, 3]
+    theta = _grid_yaw(lambda th: np.minimum(_arc_residuals(fa, fb, th, travel, o) ** 2, thr**2).sum(1),
+                      cfg.planar_max_yaw)
+    n_in = int(np.sum(_arc_residuals(fa, fb, np.array([theta]), travel, o)[0] < thr))
+    return (theta, n_in) if n_in >= cfg.min_matches else fail
 
 
-def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, R_body_cam: np.ndarray,
-                          cfg: VOConfig = VOConfig()) -> np.ndarray:
+def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, T_body_cam: np.ndarray,
+                          cfg: VOConfig = VOConfig(), travel: np.ndarray | None = None) -> np.ndarray:
     """Yaw of the body carrying a camera from each frame to the next: ``(T - 1,)`` rad, NaN where
     the two frames did not match. ``images``: T grayscale uint8 frames of one camera; ``K (3, 3)``;
-    ``R_body_cam (3, 3)`` the camera's rigid mount rotation in a body frame whose z axis is up."""
-    K, R_body_cam = np.asarray(K, np.float64), np.asarray(R_body_cam, np.float64)
-    if K.shape != (3, 3) or R_body_cam.shape != (3, 3):
-        raise ValueError(f"camera_yaw_increments: K and R_body_cam must be (3, 3), got {K.shape} and "
-                         f"{R_body_cam.shape}")
+    ``T_body_cam (4, 4)`` the camera's rigid mount in a body frame whose z axis is up (for
+    "nonholonomic", whose origin is the axle's centre); ``travel (T - 1,)`` m the body's axle
+    covers between frames (needed by "nonholonomic" alone)."""
+    K, T_body_cam = np.asarray(K, np.float64), np.asarray(T_body_cam, np.float64)
+    if K.shape != (3, 3) or T_body_cam.shape != (4, 4):
+        raise ValueError(f"camera_yaw_increments: K must be (3, 3) and T_body_cam (4, 4), got {K.shape} and "
+                         f"{T_body_cam.shape}")
+    n = max(len(images) - 1, 0)
+    if cfg.method == "nonholonomic" and (travel is None or np.shape(travel) != (n,)):
+        raise ValueError(f"camera_yaw_increments: method 'nonholonomic' needs travel ({n},) m between frames, got "
+                         f"{None if travel is None else np.shape(travel)}")
+    R_body_cam = T_body_cam[:3, :3]
     feats = [keypoints(im, cfg) for im in images]
-    out = np.full(max(len(images) - 1, 0), np.nan)
-    for i in range(len(out)):
+    out = np.full(n, np.nan)
+    for i in range(n):
         if cfg.method == "planar":
             out[i] = planar_yaw(feats[i], feats[i + 1], K, R_body_cam, cfg)[0]
+        elif cfg.method == "nonholonomic":
+            out[i] = nonholonomic_yaw(feats[i], feats[i + 1], K, T_body_cam, float(travel[i]), cfg)[0]
         else:
             rv, _ = relative_rotation(feats[i], feats[i + 1], K, cfg)
             out[i] = (R_body_cam @ rv)[2]
@@ -252,21 +324,23 @@ def read_gray(path: str) -> np.ndarray:
     return image
 
 
-def scene_camera_increments(image_paths: np.ndarray, K: np.ndarray, R_body_cam: np.ndarray,
-                            cfg: VOConfig = VOConfig(), workers: int | None = None) -> np.ndarray:
+def scene_camera_increments(image_paths: np.ndarray, K: np.ndarray, T_body_cam: np.ndarray,
+                            cfg: VOConfig = VOConfig(), workers: int | None = None,
+                            travel: np.ndarray | None = None) -> np.ndarray:
     """:func:`camera_yaw_increments` of each camera of one scene, in threads (OpenCV releases the GIL).
 
-    ``image_paths (T, C)`` JPEG paths, ``K (C, 3, 3)``, ``R_body_cam (C, 3, 3)`` -> ``(C, T - 1)``.
+    ``image_paths (T, C)`` JPEG paths, ``K (C, 3, 3)``, ``T_body_cam (C, 4, 4)``, ``travel (T - 1,)``
+    (for "nonholonomic") -> ``(C, T - 1)``.
     """
     cfg.validate()
     image_paths = np.asarray(image_paths, dtype=object)
     C = image_paths.shape[-1]
-    if image_paths.ndim != 2 or np.shape(K)[0] != C or np.shape(R_body_cam)[0] != C:
-        raise ValueError(f"scene_camera_increments: image_paths (T, C), K (C, 3, 3) and R_body_cam (C, 3, 3) must "
-                         f"agree, got {image_paths.shape}, {np.shape(K)} and {np.shape(R_body_cam)}")
+    if image_paths.ndim != 2 or np.shape(K)[0] != C or np.shape(T_body_cam) != (C, 4, 4):
+        raise ValueError(f"scene_camera_increments: image_paths (T, C), K (C, 3, 3) and T_body_cam (C, 4, 4) must "
+                         f"agree, got {image_paths.shape}, {np.shape(K)} and {np.shape(T_body_cam)}")
 
     def one(c):
-        return camera_yaw_increments([read_gray(p) for p in image_paths[:, c]], K[c], R_body_cam[c], cfg)
+        return camera_yaw_increments([read_gray(p) for p in image_paths[:, c]], K[c], T_body_cam[c], cfg, travel)
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(C, os.cpu_count() or 1)) as pool:
         return np.stack(list(pool.map(one, range(C))))

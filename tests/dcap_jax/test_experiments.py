@@ -486,11 +486,12 @@ def _camera_yaw_claiming(split: runner.Split, offset: float) -> dict[str, np.nda
 def test_trailer_vo_row_starts_where_the_trailer_cameras_put_it(export_root, splits, baseline_preds):
     root, _ = export_root
     train, val = splits
-    rotations = runner.trailer_camera_rotations(root)
-    assert set(rotations) == {"53ft"} and rotations["53ft"].shape == (3, 3, 3)
-    # CAM_BACK's mount agrees with the workshop geometry, measured the same way on training scenes.
-    np.testing.assert_allclose(rotations["53ft"][0], np.asarray(val.scenes[0].geometry.T_trailer_rear)[:3, :3],
-                               atol=1e-5)
+    mounts = runner.trailer_camera_mounts(root)
+    assert set(mounts) == {"53ft"} and mounts["53ft"].shape == (3, 4, 4)
+    # CAM_BACK's mount agrees with the workshop geometry, measured the same way on training scenes;
+    # the trailer frame's origin is its axle, ahead of the rear cameras.
+    np.testing.assert_allclose(mounts["53ft"][0], np.asarray(val.scenes[0].geometry.T_trailer_rear), atol=1e-5)
+    assert (mounts["53ft"][:, 0, 3] < -1.0).all()
     fit = runner.fit_trailer_vo(train, _camera_yaw_claiming(train, 0.0))
     assert fit.shrink == pytest.approx(runner.fit_start_shrink(train))
     assert 0.0 < fit.meas_std < 1e-3  # the median outvotes the gross error
@@ -528,20 +529,21 @@ def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypat
     _, val = splits
     calls = []
 
-    def fake(paths, K, R, cfg):
+    def fake(paths, K, T, cfg, travel=None):
+        assert T.shape == (3, 4, 4) and travel.shape == (len(paths) - 1,)
         calls.append(cfg)
         return np.full((3, len(paths) - 1), float(len(calls)))
 
     monkeypatch.setattr(trailer_vo, "scene_camera_increments", fake)
-    rotations = {"53ft": np.tile(np.eye(3), (3, 1, 1))}
+    mounts = {"53ft": np.tile(np.eye(4), (3, 1, 1))}
     cache = str(tmp_path / "vo" / "val.npz")
-    first = runner.trailer_vo_increments(val, rotations, cache=cache)
+    first = runner.trailer_vo_increments(val, mounts, cache=cache)
     assert len(calls) == len(val.scenes) and os.path.isfile(cache)
-    again = runner.trailer_vo_increments(val, rotations, cache=cache)
+    again = runner.trailer_vo_increments(val, mounts, cache=cache)
     assert len(calls) == len(val.scenes)  # read back, not measured again
     for name in first:
         np.testing.assert_array_equal(again[name], first[name])
-    other = runner.trailer_vo_increments(val, rotations, cfg=trailer_vo.VOConfig(method="ransac"), cache=cache)
+    other = runner.trailer_vo_increments(val, mounts, cfg=trailer_vo.VOConfig(method="ransac"), cache=cache)
     assert len(calls) == 2 * len(val.scenes)  # another config measures again and replaces the cache
     assert all(not np.array_equal(other[n], first[n]) for n in first)
 

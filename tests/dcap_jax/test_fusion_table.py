@@ -44,9 +44,10 @@ def test_measure_trailer_vo_keeps_each_export_in_its_own_cache(monkeypatch, tmp_
     from dcap_jax.baselines import runner
 
     caches = []
-    monkeypatch.setattr(runner, "trailer_camera_rotations", lambda root, split="train": {})
+    monkeypatch.setattr(runner, "trailer_camera_mounts", lambda root, split="train": {})
     monkeypatch.setattr(runner, "trailer_vo_increments",
-                        lambda sp, rotations, cfg=None, cache=None: caches.append(cache) or {})
+                        lambda sp, mounts, cfg=None, cache=None, start_shrink=0.0: caches.append(cache) or {})
+    monkeypatch.setattr(runner, "fit_start_shrink", lambda train: 0.0)
     monkeypatch.setattr(runner, "fit_trailer_vo", lambda train, increments: None)
     train = types.SimpleNamespace(root="data/default", name="train")
     clean = types.SimpleNamespace(root="data/default", name="val")

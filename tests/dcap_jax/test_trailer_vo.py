@@ -62,6 +62,62 @@ def test_planar_yaw_recovers_the_trailer_yaw_and_a_pure_rotation(yaw, forward):
         trailer_vo.relative_rotation(a, b, K, cfg)
 
 
+def _arc_views(yaw: float, travel: float, o: np.ndarray, ground: bool, seed: int = 0, n: int = 400):
+    """Keypoints seen by a rear camera mounted at ``o`` (trailer frame, origin the axle) before and
+    after the axle travels ``travel`` m along a circular arc turning ``yaw`` rad; ``ground``: every
+    point on the road (z = 0), the near-planar scene behind a trailer in an open town."""
+    rng = np.random.default_rng(seed)
+    z = np.zeros(n) if ground else rng.uniform(-1.0, 8.0, n)
+    pts = np.c_[o[0] - rng.uniform(4, 60, n), rng.uniform(-20, 20, n), z]
+    T_cam = np.eye(4)
+    T_cam[:3, :3], T_cam[:3, 3] = R_TRAILER_BACK, o
+    T_b = np.eye(4)
+    T_b[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    T_b[:3, 3] = travel * np.cos(yaw / 2), travel * np.sin(yaw / 2), 0.0
+
+    def project(T_trailer_pose):
+        p = (np.c_[pts, np.ones(n)] @ np.linalg.inv(T_trailer_pose @ T_cam).T)[:, :3]
+        uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+        return uv, (p[:, 2] > 0.5) & (uv[:, 0] > 0) & (uv[:, 0] < 224) & (uv[:, 1] > 0) & (uv[:, 1] < 128)
+
+    (uv_a, ok_a), (uv_b, ok_b) = project(np.eye(4)), project(T_b)
+    ok = ok_a & ok_b
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    noise = rng.normal(scale=0.05, size=uv_b.shape)
+    return (uv_a[ok], desc[ok]), (uv_b[ok] + noise[ok], desc[ok]), T_cam
+
+
+@pytest.mark.parametrize("yaw,travel,ground", [(0.02, 0.5, False), (-0.03, 0.8, True), (0.015, 0.0, False)])
+def test_nonholonomic_yaw_recovers_the_yaw_of_a_trailer_on_its_arc(yaw, travel, ground):
+    """Oracle: the camera 3 m behind the axle and 1 m to its side swings sideways as the trailer
+    turns; the wheel constraint gives that translation from the yaw, on a road-only scene and
+    standing still (turning in place) too."""
+    a, b, T_cam = _arc_views(yaw, travel, np.array([-3.0, 1.0, 2.5]), ground)
+    cfg = trailer_vo.VOConfig(method="nonholonomic")
+    theta, n = trailer_vo.nonholonomic_yaw(a, b, K, T_cam, travel, cfg)
+    assert n >= cfg.min_matches and theta == pytest.approx(yaw, abs=5e-4)
+    with pytest.raises(ValueError, match="nonholonomic_yaw"):
+        trailer_vo.relative_rotation(a, b, K, cfg)
+
+
+def test_arc_displacement_is_the_swung_lever_arm_plus_the_chord():
+    o = np.array([-3.0, 1.0, 2.5])
+    d = trailer_vo.arc_displacement(np.array([0.0, 0.1]), 0.5, o)
+    np.testing.assert_allclose(d[0], [0.5, 0.0, 0.0])  # straight on: the axle's travel
+    R = np.array([[np.cos(0.1), -np.sin(0.1)], [np.sin(0.1), np.cos(0.1)]])
+    np.testing.assert_allclose(d[1], np.r_[0.5 * np.array([np.cos(0.05), np.sin(0.05)]) + R @ o[:2] - o[:2], 0.0],
+                               atol=1e-12)
+
+
+def test_camera_yaw_increments_refuses_a_nonholonomic_run_without_travel():
+    frames = [np.zeros((16, 16), np.uint8)] * 3
+    cfg = trailer_vo.VOConfig(method="nonholonomic")
+    with pytest.raises(ValueError, match=r"needs travel \(2,\)"):
+        trailer_vo.camera_yaw_increments(frames, K, np.eye(4), cfg)
+    with pytest.raises(ValueError, match=r"T_body_cam \(4, 4\)"):
+        trailer_vo.camera_yaw_increments(frames, K, np.eye(3), cfg, travel=np.ones(2))
+
+
 def test_above_horizon_keeps_only_matches_above_the_principal_row():
     a, b = _views(0.02, forward=0.6)
     cfg = trailer_vo.VOConfig(above_horizon_px=2.0)
