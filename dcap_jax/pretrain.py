@@ -110,6 +110,10 @@ class PretrainConfig:
     augment: AugmentConfig = AugmentConfig()
     # Per-class random RGB gain in [1 - r, 1 + r] before the jitter (0: off); reads the labels.
     recolour: float = 0.0
+    # Stop after the first step at which training has run this many seconds, the first step's compile
+    # included (0: off), then score and save as usual: a guard for calls with a hard wall-clock
+    # limit. The learning-rate schedule stays num_steps' (a stopped run ends before its decay does).
+    max_seconds: float = 0.0
 
     def validate(self) -> None:
         checks = [
@@ -120,6 +124,7 @@ class PretrainConfig:
             (min(self.w_camera, self.w_depth, self.w_seg) >= 0, "loss weights must be >= 0"),
             (self.grad_scales >= 1, f"grad_scales must be >= 1, got {self.grad_scales}"),
             (0.0 <= self.recolour < 1.0, f"recolour must be in [0, 1), got {self.recolour}"),
+            (self.max_seconds >= 0, f"max_seconds must be >= 0 (0: off), got {self.max_seconds}"),
             (self.split in ("train",), f"pretraining reads the training split only, got split={self.split!r}"),
             (self.augment.crop == 0 and self.augment.camera_dropout == 0,
              "pretraining takes colour jitter only (augment.brightness / contrast / saturation): augment.crop and "
@@ -482,18 +487,24 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, frames: dict | Non
         idx = np.random.default_rng([cfg.seed, step]).choice(n, cfg.batch_size, replace=False)
         batch = {k: jnp.asarray(frames[k][idx]) for k in keys}
         state, logs = _step_jit(state, batch)
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.num_steps:
+        out_of_time = bool(cfg.max_seconds) and time.perf_counter() - t0 >= cfg.max_seconds
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.num_steps or out_of_time:
             logs = {k: float(v) for k, v in jax.device_get(logs).items()}
             if not math.isfinite(logs["loss"]):
                 raise FloatingPointError(f"pretraining loss became {logs['loss']} at step {step + 1}")
             history.append({"step": step + 1, "time_s": time.perf_counter() - t0, **logs})
             log.info("step %d: %s", step + 1, " ".join(f"{k}={v:.4f}" for k, v in logs.items()))
+        if out_of_time:
+            log.warning("max_seconds=%g reached: stopping after step %d of %d", cfg.max_seconds, step + 1,
+                        cfg.num_steps)
+            break
     train_s = time.perf_counter() - t0
     val = {}
     if val_frames:
         pred = predict_frames(state.params, spec, val_frames["images"])
         val = dense_metrics(pred, val_frames, cfg.heads.num_classes, mean_pose(frames["T_front_cam"]), tuple(cameras))
     val["train_seconds"] = train_s
+    val["train_steps"] = int(jax.device_get(state.step))
     save(run_dir, state, cfg, val, history)
     return state, val
 

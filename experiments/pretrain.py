@@ -95,7 +95,8 @@ def record_table(path: str, cfg: pt.PretrainConfig, val_frames: dict, pred: dict
              "Other cameras, ΔT m / RRA rad (mean training pose in brackets): " + "; ".join(
                  f"{n} {val[f'{n}_dT']:.2f} / {val[f'{n}_rra_rad']:.3f} ({val[f'{n}_mean_pose_dT']:.2f} / "
                  f"{val[f'{n}_mean_pose_rra_rad']:.3f})" for n in cameras[1:] if n != "CAM_BACK") + ".",
-             f"Pretraining: {cfg.num_steps} steps of {cfg.batch_size} frames x {len(cameras)} cameras, "
+             f"Pretraining: {val.get('train_steps', cfg.num_steps)} steps of {cfg.batch_size} frames x "
+             f"{len(cameras)} cameras, "
              f"{val['train_seconds'] / 60:.1f} min of training on the shared CPU."]
     table = results_doc.make_table(
         f"pretrain_{os.path.basename(cfg.data_root.rstrip('/'))}_{cfg.val_split}",
@@ -148,8 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             [f"--config {args.config}"] * (args.config != "pretrain") + [f"--set {a}" for a in args.set])
         record_table(args.record, cfg, val_frames, pred, val, pt.mean_pose(frames["T_front_cam"]), command.strip(),
                      args.date, cameras)
-    print(f"\n{cfg.name}: {cfg.num_steps} steps on {len(frames['images'])} training frames of {cfg.data_root}; "
-          f"split '{cfg.val_split}' ({len(val_frames['images'])} frames)\n")
+    print(f"\n{cfg.name}: {int(state.step)} of {cfg.num_steps} steps on {len(frames['images'])} training frames of "
+          f"{cfg.data_root}; split '{cfg.val_split}' ({len(val_frames['images'])} frames)\n")
     print(summary_table(val, cameras))
     print(f"\nwrote {run_dir}/checkpoints, {run_dir}/pretrain_metrics.json, {png}")
     print(f"pretraining {val['train_seconds'] / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min")

@@ -116,6 +116,16 @@ def test_export_without_dense_labels_is_named(tmp_path):
         pt.load_frames(root, "train", IMAGE, (4, 8))
 
 
+def test_max_seconds_stops_early_and_still_saves(dense_export, tmp_path):
+    # The fixture's spec (max_seconds is no part of it), so the step compiled there is reused.
+    cut = dataclasses.replace(PCFG, data_root=dense_export, max_seconds=1e-9)
+    state, val = pt.pretrain(cut, tmp_path / "cut", val_frames={})
+    assert val["train_steps"] == int(state.step) == 1 < cut.num_steps
+    assert int(pt.restore(tmp_path / "cut").step) == 1
+    with pytest.raises(ValueError, match="max_seconds"):
+        dataclasses.replace(PCFG, max_seconds=-1.0).validate()
+
+
 def test_pretraining_never_reads_val_or_test_for_training():
     with pytest.raises(ValueError, match="training split only"):
         dataclasses.replace(PCFG, split="val").validate()
@@ -298,6 +308,20 @@ def test_make_pretrain_config_fits_the_default_config_encoder():
     assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(default)
     with pytest.raises(ValueError, match="not PretrainConfig"):
         experiment_configs.load("default", pt.PretrainConfig)
+
+
+def test_gpu_pretrain_config_fits_the_gpu_configs_encoder():
+    from experiments import configs as experiment_configs
+    from experiments.configs import gpu_pretrain as module
+
+    cfg = experiment_configs.load("gpu_pretrain", pt.PretrainConfig)
+    assert "Run" in module.__doc__ and "experiments.pretrain" in module.__doc__ and "Expect" in module.__doc__
+    assert cfg.model_config().image_size == (128, 224) and cfg.heads.camera_bias
+    pretrained = experiment_configs.load("gpu_pretrained")
+    assert pretrained.pretrained_encoder == "runs/gpu_pretrain" and pretrained.model_config().frozen_encoder
+    assert pretrained.data.root == cfg.data_root and pretrained.data.generate_args == ("--dense",)
+    for name in ("gpu_default", "gpu_pretrained"):
+        assert pt.encoder_shapes(cfg.model_config()) == pt.encoder_shapes(experiment_configs.load(name).model_config())
 
 
 def test_mirror_pretrain_config_fits_the_mirror_config_encoder():

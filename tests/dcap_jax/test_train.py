@@ -256,7 +256,7 @@ def test_grain_eval_source_keeps_every_frame(export_root):
 
 @pytest.mark.parametrize(
     "name", ["default", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full",
-             "mirror", "held_out_40ft", "res_224", "gpu_default"]
+             "mirror", "held_out_40ft", "res_224", "gpu_default", "gpu_pretrained"]
 )
 def test_experiment_configs_load_and_describe_themselves(name):
     from experiments import configs
