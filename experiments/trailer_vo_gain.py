@@ -5,11 +5,14 @@
 For each split, on the frames where the trailer turns by more than ``--min-turn`` rad a frame,
 prints the median of (camera yaw increment / true trailer yaw increment) per trailer camera and
 for their median (what :func:`dcap_jax.baselines.trailer_vo.trailer_yaw_increments` passes on),
-with the share of those frames each camera measured. The increments are those of
+with the share of those frames each camera measured, and the RMS error of the median of three
+against the true increments (all frames, turning frames). The increments are those of
 ``experiments.pose_table --trailer-vo`` (cached under ``runs/trailer_vo``); the true increments
 are :func:`runner.true_trailer_yaw_increments` (the export's poses). A diagnostic: it fits
-nothing. Expect about 0.8-0.9 on train, 0.9-1.0 on val and about 0.5-0.6 on every camera of test
-(2-core CPU, 2026-12-22; the increments measured in about 5 min when not cached).
+nothing. Expect, with the default (``nonholonomic``) method, medians of three of 1.01 on train and
+val and 0.87 on test, RMS errors 1.38 / 0.97 / 1.19 mrad over all frames of train / val / test;
+with ``--method usac_accurate`` 0.84 / 0.93 / 0.58 and 2.82 / 2.05 / 2.69 mrad (2-core CPU,
+2026-12-24; the increments measured in about 5 min when not cached).
 """
 
 from __future__ import annotations
@@ -38,6 +41,18 @@ def gains(split: runner.Split, increments: dict[str, np.ndarray], min_turn: floa
     return out
 
 
+def increment_errors(split: runner.Split, increments: dict[str, np.ndarray], min_turn: float) -> dict[str, float]:
+    """RMS error (rad) of the median of three against the true yaw increments: ``{"all": ...,
+    "turning": ...}`` (frames turning by more than ``min_turn`` rad), over the frames measured."""
+    M = np.concatenate([np.asarray(increments[s.name], np.float64) for s in split.scenes], 1)
+    tr = np.concatenate([runner.true_trailer_yaw_increments(split, s) for s in split.scenes])
+    err = trailer_vo.trailer_yaw_increments(M) - tr
+    ok = np.isfinite(err)
+    turning = ok & (np.abs(tr) > min_turn)
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) if e.size else float("nan")  # noqa: E731
+    return {"all": rms(err[ok]), "turning": rms(err[turning])}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="data/default")
@@ -54,11 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     others = tuple(runner.load_split(a.data, s) for s in ("val", "test") if dcap_data.split_scenes(a.data, s))
     cfg = trailer_vo.VOConfig(method=a.method, above_horizon_px=a.above_horizon_px)
     increments, _ = runner.measure_trailer_vo(train, others, a.cache, cfg)
-    print("| split | " + " | ".join([*rig.TRAILER_CHANNELS, "median of three"]) + " |")
-    print("|---|" + "---:|" * (len(rig.TRAILER_CHANNELS) + 1))
+    head = [*rig.TRAILER_CHANNELS, "median of three", "RMS error, all / turning (mrad)"]
+    print("| split | " + " | ".join(head) + " |")
+    print("|---|" + "---:|" * len(head))
     for sp in (train, *others):
         g = gains(sp, increments, a.min_turn)
-        print(f"| {sp.name} | " + " | ".join(f"{v:.2f} ({share:.2f} measured)" for v, share in g.values()) + " |")
+        e = increment_errors(sp, increments, a.min_turn)
+        print(f"| {sp.name} | " + " | ".join(f"{v:.2f} ({share:.2f} measured)" for v, share in g.values())
+              + f" | {1e3 * e['all']:.2f} / {1e3 * e['turning']:.2f} |")
     if a.val_row:
         val = next(sp for sp in others if sp.name == "val")
         fit = runner.fit_trailer_vo(train, increments)

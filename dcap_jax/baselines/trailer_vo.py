@@ -9,15 +9,18 @@ depends on its start through the hitch model, since the trailer forgets its star
 ``L2`` of travel (:func:`dcap_jax.baselines.hitch.kinematic_prior_step`'s sensitivity). So a clip's
 trailer yaw increments pin down its start (:func:`dcap_jax.baselines.hitch.start_from_trailer_yaw`).
 
-Here the increments come from two-view geometry of consecutive frames of each trailer camera,
-with OpenCV (the field's tool for it): SIFT matches, the essential matrix by USAC (RANSAC with
-local optimization: on exact synthetic correspondences it finds the yaw to 0.3 mrad, where the
-classic 5-point RANSAC without refinement is off by 2 mrad) and ``recoverPose``. The camera's
-rotation is brought into the trailer frame through the camera's rigid mount (measured on training
-scenes), and its vertical component is the trailer's yaw increment. The essential matrix
-separates rotation from translation; a whole-image shift (phase correlation) does not, and behind
-a moving trailer the receding scene shifts one-sided content by pixels per frame, more than the
-rotation of a gentle curve.
+Here the increments come from two-view geometry of consecutive frames of each trailer camera:
+SIFT matches (OpenCV, the field's tool for them), then the yaw under the trailer's wheel
+constraint (:func:`nonholonomic_yaw`, the default): the trailer axle follows a circular arc, so
+the camera's translation follows from the yaw, its travel and the camera's mount (measured on
+training scenes), and one degree of freedom is searched. The essential matrix (OpenCV's USAC and
+``recoverPose``, ``method="usac_accurate"``) leaves the translation free, and behind a trailer,
+looking along the motion at a near-planar, distant scene, it trades sideways translation for
+rotation: on turns it found 0.84 (train) and 0.93 (val) of the trailer's yaw, 0.58 in the open
+test towns, with an RMS increment error of 2.05 mrad on val against 0.97 mrad under the wheel
+constraint (``docs/results.md``, table ``trailer_vo_variants_default_val``). A whole-image shift
+(phase correlation) separates neither: behind a moving trailer the receding scene shifts one-sided
+content by pixels per frame, more than the rotation of a gentle curve.
 
 Per frame the median over the trailer's cameras is kept: one camera staring at a blank wall or
 misled by the trailer's own shadow is outvoted by the other two.
@@ -58,7 +61,7 @@ class VOConfig:
     # or "planar" (:func:`planar_yaw`: yaw and heading of a planar motion, 2 degrees of freedom), or
     # "nonholonomic" (:func:`nonholonomic_yaw`: the yaw alone, the translation following from it and the
     # odometry's travel through the trailer's axle, 1 degree of freedom).
-    method: str = "usac_accurate"
+    method: str = "nonholonomic"
     planar_max_yaw: float = 0.15  # rad per frame searched by "planar"
     planar_max_heading: float = 0.3  # rad: the translation's direction off the body's x axis
     # Keep only matches this many pixels above the principal point's row in both views (None: all):
@@ -109,22 +112,19 @@ def _matches(feats_a, feats_b, cfg: VOConfig, K: np.ndarray) -> tuple[np.ndarray
     return A, B
 
 
-def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig()) -> tuple[np.ndarray, int]:
+def relative_rotation(feats_a, feats_b, K: np.ndarray, cfg: VOConfig = VOConfig(method="usac_accurate")
+                      ) -> tuple[np.ndarray, int]:
     """Rotation of the camera from view a to view b, as a rotation vector ``(3,)`` in camera a's
     frame (OpenCV axes), and the number of inlier matches; NaNs and 0 when the two views do not
     match well enough. ``feats_*``: :func:`keypoints` of each view; ``K (3, 3)``.
 
-    Its known weakness: on slow, sharp turns (under about 6 m/s, a U-turn or a single turn) the
-    median of the three cameras finds only 0.7-0.8 of the trailer's true yaw per frame (training
-    clips, 2026-12-22), and the start fit inherits the shortfall. The cause was not found: it is
-    not the refinement (USAC against the classic RANSAC: both short), not matches that stay still
-    in the image (the trailer's own shadow; dropping those under 1 px of flow changed nothing), and
-    a rotation-only model for the camera looking back along the motion recovered those clips but
-    locked onto the shadow on others (0.159 m against 0.129 m on validation, with RANSAC). On the
-    open test towns the shortfall (0.58 of the yaw) comes from the ground's matches: with matches
-    above the horizon only (``VOConfig.above_horizon_px``) CAM_BACK sees 0.96 of it, but the sky
-    alone is sparse and noisy (the start fit 0.154 m against 0.087 m on val, so not the default;
-    ``docs/results.md``, table ``trailer_vo_variants_default_val``).
+    Its weakness behind a trailer: on turns the median of the three cameras finds only 0.84 of the
+    trailer's true yaw per frame on training clips, 0.58 in the open test towns (2026-12-24). The
+    five free degrees of freedom trade the yaw for a sideways translation where the scene is
+    near-planar and distant; matches above the horizon only (``VOConfig.above_horizon_px``) give
+    CAM_BACK 0.96 of the test yaw but are sparse and noisy. :func:`nonholonomic_yaw` ties the
+    translation to the yaw and is the default (``docs/results.md``, table
+    ``trailer_vo_variants_default_val``).
     """
     _require_cv2()
     if cfg.method in ("planar", "nonholonomic"):

@@ -521,6 +521,10 @@ def test_trailer_vo_gain_reads_each_cameras_share_of_the_true_yaw(splits):
     assert 0.7 - 1e-6 <= g["median of three"][0] <= 0.9 + 1e-6 and g["median of three"][1] == 1.0
     with pytest.raises(ValueError, match="no frame turning"):
         trailer_vo_gain.gains(val, claimed, min_turn=10.0)
+    # Every camera 1 mrad high: the median of three is 1 mrad off on every frame.
+    high = {n: np.stack([d + 1e-3] * 3) for n, d in true.items()}
+    e = trailer_vo_gain.increment_errors(val, high, min_turn=1e-4)
+    assert e["all"] == pytest.approx(1e-3) and e["turning"] == pytest.approx(1e-3)
 
 
 def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypatch):

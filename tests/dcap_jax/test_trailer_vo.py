@@ -120,7 +120,7 @@ def test_camera_yaw_increments_refuses_a_nonholonomic_run_without_travel():
 
 def test_above_horizon_keeps_only_matches_above_the_principal_row():
     a, b = _views(0.02, forward=0.6)
-    cfg = trailer_vo.VOConfig(above_horizon_px=2.0)
+    cfg = trailer_vo.VOConfig(method="usac_accurate", above_horizon_px=2.0)
     kept = trailer_vo._matches(a, b, cfg, K)
     assert kept is not None and np.all(kept[0][:, 1] < K[1, 2] - 2.0) and np.all(kept[1][:, 1] < K[1, 2] - 2.0)
     assert len(kept[0]) < len(trailer_vo._matches(a, b, trailer_vo.VOConfig(), K)[0])
