@@ -22,8 +22,11 @@ if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
 
 import jax  # noqa: E402,F401
+from fast_compile import unroll_cpu_threefry  # noqa: E402
 
 import articulated_sim  # noqa: E402,F401  (imports mujoco.mjx quietly before any test module does)
+
+unroll_cpu_threefry()
 
 # The costliest test files, longest first (seconds of a fresh-cache run on the 2-core CPU). With
 # `-n 2 --dist loadfile` a worker takes the next file whenever it is free, so starting the long

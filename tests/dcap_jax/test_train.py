@@ -172,6 +172,9 @@ _DATA_PARALLEL = textwrap.dedent(
     import sys, json
     import jax, numpy as np
     sys.path.insert(0, {tests!r})
+    sys.path.insert(0, {suite!r})
+    from fast_compile import unroll_cpu_threefry
+    unroll_cpu_threefry()  # as in the suite's own processes (its init compiles in a third of the time)
     from test_train import CFG, _sources
     from dcap_jax import configs
     from dcap_jax import data
@@ -189,8 +192,8 @@ _DATA_PARALLEL = textwrap.dedent(
 
 def test_data_parallel_on_four_devices_matches_one(uninterrupted, tmp_path):
     expected, _ = uninterrupted
-    script = _DATA_PARALLEL.format(tests=str(Path(__file__).parent), run=str(tmp_path / "dp"),
-                                   out=str(tmp_path / "p.npz"))
+    script = _DATA_PARALLEL.format(tests=str(Path(__file__).parent), suite=str(Path(__file__).parents[1]),
+                                   run=str(tmp_path / "dp"), out=str(tmp_path / "p.npz"))
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)

@@ -1,0 +1,22 @@
+"""Compile-time settings of the test processes that change no result (imported by conftest, and by
+the processes tests start that run JAX programs the suite also compiles)."""
+
+import os
+
+
+def unroll_cpu_threefry() -> bool:
+    """Lower the threefry PRNG on CPU as JAX does on other backends (its 5 rounds unrolled, an
+    out-of-line function) instead of as a 5-step while loop. Same uint32 arithmetic, so the same
+    bits; XLA:CPU compiles a while loop per random draw slowly: the tiny dCAP's initialisation
+    compiles in 2.8 s instead of 8.1 s. Uses JAX internals: where they moved, nothing changes.
+    ``DCAP_TEST_ROLLED_THREEFRY=1`` keeps JAX's own lowering. Returns whether it applied."""
+    if os.environ.get("DCAP_TEST_ROLLED_THREEFRY") == "1":
+        return False
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as t2
+
+        mlir.register_lowering(t2.threefry2x32_p, t2._threefry2x32_lowering_rule, platform="cpu", inline=False)
+    except (ImportError, AttributeError):
+        return False
+    return True
