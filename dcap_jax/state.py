@@ -96,15 +96,20 @@ def extra_inputs(batch: dict) -> dict:
     return {k: batch[k] for k in EXTRA_KEYS if k in batch}
 
 
+def init_params(model_cfg: Any, example_batch: dict, init_key: jax.Array) -> Any:
+    """The model's fresh parameters (Flax ``init``) from ``init_key``; ``example_batch`` as in
+    :func:`create_train_state`."""
+    images, ego, valid = model_inputs(example_batch)
+    return dcap.DCAP(model_cfg).init(init_key, images, ego, valid, **extra_inputs(example_batch))
+
+
 def create_train_state(spec: StepSpec, example_batch: dict, seed: int) -> TrainState:
     """Fresh state: model params from ``seed`` and an optimizer state. Jit it with out_shardings.
 
     ``example_batch`` needs the shapes of one batch (a batch of size 1 is enough).
     """
     init_key, run_key = jax.random.split(jax.random.PRNGKey(seed))
-    model = dcap.DCAP(spec.model)
-    images, ego, valid = model_inputs(example_batch)
-    params = model.init(init_key, images, ego, valid, **extra_inputs(example_batch))
+    params = init_params(spec.model, example_batch, init_key)
     return TrainState(
         params=params,
         opt_state=make_optimizer(spec).init(params),
