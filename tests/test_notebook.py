@@ -12,8 +12,17 @@ NOTEBOOK = ROOT / "experiments" / "notebooks" / "quickstart.ipynb"
 
 
 @pytest.mark.slow
-def test_quickstart_runs_and_shows_its_outputs():
+def test_quickstart_runs_and_shows_its_outputs(tmp_path, monkeypatch):
     nb = nbformat.read(NOTEBOOK, as_version=4)
+    # The kernel compiles as the suite's processes do (fast_compile: the same bits, the dCAP init of
+    # the untrained branch in 4 s instead of 12 s), from an IPython startup file that leaves no name
+    # behind in the notebook's namespace.
+    startup = tmp_path / "ipython" / "profile_default" / "startup"
+    startup.mkdir(parents=True)
+    fast = Path(__file__).with_name("fast_compile.py")
+    call = f"__import__('runpy').run_path({str(fast)!r})['unroll_cpu_threefry']()"
+    (startup / "00-fast-compile.py").write_text(call + "\n")
+    monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
     nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
                             resources={"metadata": {"path": str(ROOT)}}).execute()
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
