@@ -549,7 +549,47 @@ class TrailerVOFit:
 
     shrink: float
     prior_std: float  # rad
-    meas_std: float  # rad per frame
+    meas_std: float  # rad per frame: one robust spread for every increment (the fused filter's)
+    # The per-frame spread :func:`increment_std` gives the start fit: sqrt(floor^2 + (gain x the
+    # three cameras' range)^2); gain 0 keeps meas_std for every frame.
+    spread_floor: float = 0.0  # rad per frame
+    spread_gain: float = 0.0
+
+
+def camera_range(per_camera: np.ndarray) -> np.ndarray:
+    """``(T - 1,)``: the range (max - min) of the cameras' increments ``(C, T - 1)`` at each step, 0
+    where fewer than two measured."""
+    per_camera = np.asarray(per_camera, np.float64)
+    n = np.isfinite(per_camera).sum(0)
+    with np.errstate(invalid="ignore"):
+        rng = np.nanmax(np.where(n >= 2, per_camera, 0.0), 0) - np.nanmin(np.where(n >= 2, per_camera, 0.0), 0)
+    return np.where(n >= 2, rng, 0.0)
+
+
+def increment_std(per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
+    """``(T - 1,)`` rad: the std the start fit gives each measured increment. Where the three cameras
+    disagree the median is less sure (on the training clips the RMS error grows from 0.66 mrad
+    where they agree within 1.5 mrad to 3.2 mrad where they differ by over 6)."""
+    if fit.spread_gain <= 0.0:
+        return np.full(np.shape(per_camera)[-1], fit.meas_std)
+    return np.sqrt(fit.spread_floor**2 + (fit.spread_gain * camera_range(per_camera)) ** 2)
+
+
+SPREAD_FLOORS = np.geomspace(5e-5, 2e-3, 41)  # rad per frame
+SPREAD_GAINS = np.linspace(0.0, 1.5, 31)
+
+
+def fit_increment_noise(residuals: np.ndarray, ranges: np.ndarray, huber: float = 3.0) -> tuple[float, float]:
+    """``(floor, gain)`` of :func:`increment_std` maximizing the likelihood of the training residuals
+    ``(N,)`` (measured increments about those of the true start) under the start fit's Huber loss
+    (``huber`` in units of the std, as :func:`hitch.start_from_trailer_yaw`), on a grid; ``ranges
+    (N,)`` the cameras' range at each."""
+    r, g = np.abs(np.asarray(residuals, np.float64)), np.asarray(ranges, np.float64)
+    sig = np.sqrt(SPREAD_FLOORS[:, None, None] ** 2 + (SPREAD_GAINS[None, :, None] * g[None, None]) ** 2)
+    z = r[None, None] / sig
+    nll = np.log(sig).sum(-1) + np.where(z <= huber, 0.5 * z**2, huber * (z - 0.5 * huber)).sum(-1)
+    i, j = np.unravel_index(np.argmin(nll), nll.shape)
+    return float(SPREAD_FLOORS[i]), float(SPREAD_GAINS[j])
 
 
 def trailer_camera_mounts(root: str, split: str = "train") -> dict[str, np.ndarray]:
@@ -657,25 +697,32 @@ MIN_MEAS_STD = 1e-4  # rad per frame
 
 def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVOFit:
     """:class:`TrailerVOFit` from the training clips: the least-squares start share
-    (:func:`fit_start_shrink`), the RMS of the true starts about it, and a robust spread (1.4826 x
-    the median absolute deviation) of the measured increments about those of the true start, each
-    at least :data:`MIN_PRIOR_STD` / :data:`MIN_MEAS_STD`."""
+    (:func:`fit_start_shrink`), the RMS of the true starts about it, a robust spread (1.4826 x the
+    median absolute deviation) of the measured increments about those of the true start, each at
+    least :data:`MIN_PRIOR_STD` / :data:`MIN_MEAS_STD`, and the per-frame noise model of
+    :func:`increment_std` (:func:`fit_increment_noise` on the same residuals). On data/default
+    (2026-12-24): 0.69 mrad; floor 0.46 mrad, gain 0.5 on the cameras' range, which took val from
+    0.102 to 0.093 m (paired bootstrap over its 13 clips -0.009 m, 90 % interval [-0.018, -0.001]).
+    """
     shrink = fit_start_shrink(train)
-    prior_res, meas_res = [], []
+    prior_res, meas_res, ranges = [], [], []
     for s in train.scenes:
         v, w, dyaw = _vo_inputs(s, increments[s.name])
         prior_res.append(s.articulation[0] - float(hitch.steady_state_start(v[0], w[0], s.geometry, shrink)))
         beta = _kinematics_jit(v, w, s.geometry, dt=s.dt, beta0=jnp.float32(s.articulation[0]))
         meas_res.append(np.asarray(dyaw - hitch.trailer_yaw_change(w, beta, s.dt)))
+        ranges.append(camera_range(increments[s.name]))
     r = np.concatenate(meas_res)
-    r = r[np.isfinite(r)]
+    ok = np.isfinite(r)
+    r, ranges = r[ok], np.concatenate(ranges)[ok]
     if not len(r):
         raise ValueError(f"{train.root}: no trailer-camera yaw increment was measured on the training split")
     meas_std = float(1.4826 * np.median(np.abs(r - np.median(r))))
     # Floors: training clips whose starts the prior predicts exactly (or whose increments match the
     # model exactly) would otherwise make the prior, or the cameras, count infinitely.
+    floor, gain = fit_increment_noise(r, ranges)
     return TrailerVOFit(shrink=shrink, prior_std=max(float(np.sqrt(np.mean(np.square(prior_res)))), MIN_PRIOR_STD),
-                        meas_std=max(meas_std, MIN_MEAS_STD))
+                        meas_std=max(meas_std, MIN_MEAS_STD), spread_floor=max(floor, MIN_MEAS_STD), spread_gain=gain)
 
 
 TRAILER_VO_CACHE = "runs/trailer_vo"
@@ -724,7 +771,8 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[st
 def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
     v, w, dyaw = _vo_inputs(s, per_camera)
     prior = hitch.steady_state_start(v[0], w[0], s.geometry, fit.shrink)
-    beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std), jnp.float32(fit.meas_std), dt=s.dt)
+    beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std),
+                      jnp.asarray(increment_std(per_camera, fit), jnp.float32), dt=s.dt)
     return np.asarray(beta, np.float64)
 
 

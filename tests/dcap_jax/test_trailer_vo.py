@@ -190,3 +190,23 @@ def test_start_from_trailer_yaw_holds_the_prior_without_measurements():
     assert abs(float(s_huber[-1]) - 0.3) < 0.5 * abs(float(s_square[-1]) - 0.3)
     with pytest.raises(ValueError, match=r"dyaw_trailer \(T - 1,\)"):
         hitch.start_from_trailer_yaw(v, w, dyaw[:-1], GEOM, 0.0, 0.3, 0.002)
+
+
+def test_increment_noise_fit_recovers_a_floor_and_a_gain_on_the_cameras_range():
+    """Oracle: residuals drawn with std sqrt(floor^2 + (gain x range)^2); the Huber likelihood's grid
+    maximum lands next to the truth, and the per-frame std follows the cameras' disagreement."""
+    from dcap_jax.baselines import runner
+
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(0.0, 8e-3, 20000)
+    floor, gain = 5e-4, 0.5
+    res = rng.normal(size=ranges.size) * np.sqrt(floor**2 + (gain * ranges) ** 2)
+    f, g = runner.fit_increment_noise(res, ranges)
+    assert f == pytest.approx(floor, rel=0.15) and g == pytest.approx(gain, abs=0.1)
+    per = np.array([[0.010, 0.010, np.nan], [0.011, 0.016, 0.012], [np.nan, 0.013, np.nan]])
+    np.testing.assert_allclose(runner.camera_range(per), [0.001, 0.006, 0.0])
+    fit = runner.TrailerVOFit(shrink=0.3, prior_std=0.1, meas_std=7e-4, spread_floor=f, spread_gain=g)
+    std = runner.increment_std(per, fit)
+    assert std[1] > std[0] > std[2] == pytest.approx(f)  # a lone camera gets the floor
+    one = runner.TrailerVOFit(shrink=0.3, prior_std=0.1, meas_std=7e-4)
+    np.testing.assert_allclose(runner.increment_std(per, one), 7e-4)
