@@ -16,7 +16,8 @@ correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_
 
 With ``--trailer-vo`` (the increments' cache folder, :func:`runner.measure_trailer_vo`) the trailer
 cameras' yaw increments (:mod:`dcap_jax.baselines.trailer_vo`) are fused as a measurement
-(``fuse(trailer_yaw=...)``, std ``meas_std`` of :func:`runner.fit_trailer_vo` on the clean
+(``fuse(trailer_yaw=..., trailer_yaw_std=...)``, each increment's std from the three cameras'
+disagreement, :func:`runner.increment_std`, fitted by :func:`runner.fit_trailer_vo` on the clean
 training split) and four rows join: the learning-free ``runner.KINEMATICS_VO`` for comparison,
 the fused estimator from odometry + trailer cameras with both GNSS units ignored over the whole
 clip, the fused estimator from odometry + GNSS + trailer cameras, and with ``--dcap`` also the
@@ -153,11 +154,22 @@ def trailer_yaw_input(per_camera: np.ndarray, cam_ok: np.ndarray | None = None) 
     of the pair (a frozen camera measures no rotation, a dark one matches noise)."""
     from dcap_jax.baselines import trailer_vo
 
+    return np.concatenate([[np.nan], trailer_vo.trailer_yaw_increments(_healthy(per_camera, cam_ok))])
+
+
+def _healthy(per_camera: np.ndarray, cam_ok: np.ndarray | None) -> np.ndarray:
     per_camera = np.array(per_camera, np.float64)
     if cam_ok is not None:
         ok = np.asarray(cam_ok, bool)[:, list(rig.TRAILER_CAMS)].T  # (3, T)
         per_camera[~(ok[:, 1:] & ok[:, :-1])] = np.nan
-    return np.concatenate([[np.nan], trailer_vo.trailer_yaw_increments(per_camera)])
+    return per_camera
+
+
+def trailer_yaw_std_input(per_camera: np.ndarray, fit: runner.TrailerVOFit, cam_ok: np.ndarray | None = None
+                          ) -> np.ndarray:
+    """:func:`fusion.fuse`'s ``trailer_yaw_std (T,)`` beside :func:`trailer_yaw_input`: the per-frame
+    std of :func:`runner.increment_std` over the same healthy cameras, NaN at frame 0."""
+    return np.concatenate([[np.nan], runner.increment_std(_healthy(per_camera, cam_ok), fit)])
 
 
 def increment_diagnostics(sp: runner.Split, increments: dict, meas_std: float) -> dict[str, float]:
@@ -227,18 +239,19 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             pred[GNSS_OUT].append(np.asarray(no_gnss.T_front_rear, np.float64))
         if vo is not None:
             sl = slice(off, off + len(s.rows))
-            dyaw = jnp.asarray(trailer_yaw_input(vo[0][s.name], None if cam_ok is None else cam_ok[sl]), jnp.float32)
-            vo_out = fusion.fuse_jit(**{**inputs, "tractor": None, "trailer": None}, noise=noise, trailer_yaw=dyaw,
-                                     dt=s.dt)
+            ok_s = None if cam_ok is None else cam_ok[sl]
+            yaw_in = {"trailer_yaw": jnp.asarray(trailer_yaw_input(vo[0][s.name], ok_s), jnp.float32),
+                      "trailer_yaw_std": jnp.asarray(trailer_yaw_std_input(vo[0][s.name], vo[1], ok_s), jnp.float32)}
+            vo_out = fusion.fuse_jit(**{**inputs, "tractor": None, "trailer": None}, noise=noise, **yaw_in, dt=s.dt)
             pred[VO_OUT].append(np.asarray(vo_out.T_front_rear, np.float64))
-            fused_vo = fusion.fuse_jit(**inputs, noise=noise, trailer_yaw=dyaw, dt=s.dt)
+            fused_vo = fusion.fuse_jit(**inputs, noise=noise, **yaw_in, dt=s.dt)
             pred[FUSED_VO].append(np.asarray(fused_vo.T_front_rear, np.float64))
             diag["cov_vo"].append(np.asarray(vo_out.cov_front_rear, np.float64))
             diag["rejected_vo"].append(np.asarray(vo_out.rejected[:, 3]))
             diag["rejected_vo_fused"].append(np.asarray(fused_vo.rejected[:, 3]))
             diag["reported_vo"].append(np.asarray(vo_out.used[:, 4] | vo_out.rejected[:, 3]))
             if dcap is not None:
-                with_both = {**with_dcap, "trailer_yaw": dyaw}
+                with_both = {**with_dcap, **yaw_in}
                 pred[FUSED_ALL_VO].append(np.asarray(fusion.fuse_jit(**with_both).T_front_rear, np.float64))
                 pred[DCAP_VO_OUT].append(np.asarray(
                     fusion.fuse_jit(**{**with_both, "tractor": None, "trailer": None}).T_front_rear, np.float64))

@@ -227,14 +227,17 @@ def trailer_yaw_residual(x: jax.Array, z: jax.Array, geom: HitchGeometry, dt: fl
 
     ``x (14,)``: the state at frame k; ``z (5,)``: ``[dyaw, v0, w0, v1, w1]``, the measured yaw
     change of the trailer from frame k-1 to k (rad) and the interval's wheel speed and gyro at its
-    two ends (as :func:`predict_state`'s input). The model: the tractor's yaw change (trapezoid of
-    the bias-corrected gyro, as :func:`hitch.trailer_yaw_change`) minus the articulation change,
-    ``beta_k`` minus the articulation one RK4 step back from it (module docstring). ``-> (1,)``.
+    two ends (as :func:`predict_state`'s input), or ``z (6,)`` with the increment's std in units of
+    ``FusionNoise.trailer_yaw`` last (the residual is divided by it, so the filter weighs the
+    increment at that std). The model: the tractor's yaw change (trapezoid of the bias-corrected
+    gyro, as :func:`hitch.trailer_yaw_change`) minus the articulation change, ``beta_k`` minus the
+    articulation one RK4 step back from it (module docstring). ``-> (1,)``.
     """
     v0, w0, v1, w1 = x[SCALE] * z[1], z[2] - x[BIAS], x[SCALE] * z[3], z[4] - x[BIAS]
     beta_prev = hitch._rk4(x[BETA], v1, w1, v0, w0, geom, -dt)
     model = 0.5 * (w0 + w1) * dt - (x[BETA] - beta_prev)
-    return geo.wrap_angle(jnp.where(jnp.isfinite(z[0]), z[0], 0.0) - model)[None]
+    scale = z[5] if z.shape[0] > 5 else 1.0
+    return (geo.wrap_angle(jnp.where(jnp.isfinite(z[0]), z[0], 0.0) - model) / scale)[None]
 
 
 def process_cov(x: jax.Array, u: jax.Array, noise: FusionNoise, geom: HitchGeometry, dt: float) -> jax.Array:
@@ -418,7 +421,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
          tractor: GnssImu | None = None, trailer: GnssImu | None = None,
          dcap_pose: jax.Array | None = None, dcap_cov: jax.Array | None = None,
          dcap_weight: jax.Array | None = None, trailer_yaw: jax.Array | None = None,
-         dt: float = 0.1) -> FusionOutput:
+         trailer_yaw_std: jax.Array | None = None, dt: float = 0.1) -> FusionOutput:
     """Fuse every available source over one scene of T frames. ``-> FusionOutput``.
 
     ``speed (T,)``: wheel odometry (m/s); ``yaw_rate (T,)``: tractor gyro z (rad/s); NaN =
@@ -430,8 +433,9 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     camera failed, :func:`dcap_covariance_weight`), not a change of the correlated error's scale.
     ``trailer_yaw (T,)``: the trailer's yaw change from frame k-1 to k seen by its cameras (rad;
     :func:`dcap_jax.baselines.trailer_vo.trailer_yaw_increments` shifted by one frame, element 0
-    and missing ones NaN), std ``noise.trailer_yaw``, or None; used only where the interval's
-    odometry is valid (the model needs it). Pure: jit with ``dt`` static.
+    and missing ones NaN), std ``noise.trailer_yaw`` or, per frame, ``trailer_yaw_std (T,)`` (e.g.
+    :func:`dcap_jax.baselines.runner.increment_std` shifted alike), or None; used only where the
+    interval's odometry is valid (the model needs it). Pure: jit with ``dt`` static.
     """
     speed = jnp.asarray(speed)
     dtype = speed.dtype
@@ -461,7 +465,15 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
                          f"{dyaw.shape}")
     # Frame 0 has no interval to measure a change over, whatever the caller put there.
     v_yaw = jnp.isfinite(dyaw) & odo_ok & (jnp.arange(T) > 0)
-    z_yaw = jnp.concatenate([jnp.where(v_yaw, dyaw, 0.0)[:, None], jnp.where(odo_ok[:, None], odo, 0.0)], -1)
+    yaw_scale = jnp.ones(T, dtype)
+    if trailer_yaw_std is not None:
+        yaw_std = jnp.asarray(trailer_yaw_std, dtype)
+        if yaw_std.shape != (T,):
+            raise ValueError(f"trailer_yaw_std must be ({T},) like trailer_yaw, got {yaw_std.shape}")
+        v_yaw = v_yaw & jnp.isfinite(yaw_std) & (yaw_std > 0)
+        yaw_scale = jnp.where(v_yaw, yaw_std / jnp.asarray(noise.trailer_yaw, dtype), 1.0)
+    z_yaw = jnp.concatenate([jnp.where(v_yaw, dyaw, 0.0)[:, None], jnp.where(odo_ok[:, None], odo, 0.0),
+                             yaw_scale[:, None]], -1)
     corr = jnp.clip(jnp.broadcast_to(jnp.asarray(noise.dcap_corr, dtype), (6,)), 0.0, 0.99)
     phi = jnp.exp(-dt / jnp.broadcast_to(jnp.asarray(noise.dcap_tau, dtype), (6,)))
     # The correlated error's scale s_k: dCAP's own, carried over frames without a prediction.

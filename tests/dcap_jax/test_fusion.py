@@ -77,17 +77,22 @@ def _no_unit(T: int) -> GnssImu:
                    gyro=jnp.zeros((T, 3), jnp.float32))
 
 
-def _sources(T: int, noise=None, *, tractor=None, trailer=None, dcap_pose=None, dcap_cov=None, trailer_yaw=None):
+def _sources(T: int, noise=None, *, tractor=None, trailer=None, dcap_pose=None, dcap_cov=None, trailer_yaw=None,
+             trailer_yaw_std=None):
     """``fusion.fuse``'s keyword arguments with every source passed, a missing one as NaN (no report),
     and the noise explicit: one compiled program for nearly every test here (jit keys on which
     arguments are None and on whether the noise is passed; a default is baked in). Odometry alone
-    runs the None path, and the trailer-yaw test checks that it is the filter NaN sources give."""
-    return dict(noise=fusion.FusionNoise() if noise is None else noise,
+    runs the None path, and the trailer-yaw test checks that it is the filter NaN sources give (the
+    per-frame increment std, left out, is the noise's own everywhere)."""
+    noise = fusion.FusionNoise() if noise is None else noise
+    return dict(noise=noise,
                 tractor=_no_unit(T) if tractor is None else tractor,
                 trailer=_no_unit(T) if trailer is None else trailer,
                 dcap_pose=jnp.full((T, 4, 4), jnp.nan, jnp.float32) if dcap_pose is None else dcap_pose,
                 dcap_cov=jnp.full((T, 6), jnp.nan, jnp.float32) if dcap_cov is None else dcap_cov,
-                trailer_yaw=jnp.full(T, jnp.nan, jnp.float32) if trailer_yaw is None else trailer_yaw)
+                trailer_yaw=jnp.full(T, jnp.nan, jnp.float32) if trailer_yaw is None else trailer_yaw,
+                trailer_yaw_std=(jnp.full(T, noise.trailer_yaw, jnp.float32) if trailer_yaw_std is None
+                                 else trailer_yaw_std))
 
 
 def _fuse(speed, yaw_rate, geom, noise=None, **sources):
@@ -416,6 +421,23 @@ def test_trailer_yaw_outlier_is_gated():
     err = np.abs(np.asarray(out.x[after, fusion.BETA]) - truth["beta"][after]).max()
     err_ungated = np.abs(np.asarray(ungated.x[after, fusion.BETA]) - truth["beta"][after]).max()
     assert err < 0.01 and err_ungated > 3 * err, (err, err_ungated)
+
+
+def test_trailer_yaw_std_weighs_each_increment():
+    """Increments the cameras disagree on (a per-frame std 50x the noise's) are weighed at that std:
+    the same planted error that the gate rejects at the noise's std is then used, and barely moves
+    the articulation; a std of the wrong shape is refused."""
+    geom, truth, speed, yaw_rate, _, _ = _scene(seed=6, beta0=0.3)
+    T = speed.shape[0]
+    bad = slice(30, 33)
+    planted = _trailer_yaw(truth, 5e-4).at[bad].add(0.05)
+    std = jnp.full(T, fusion.FusionNoise().trailer_yaw, jnp.float32).at[bad].set(0.05)
+    out = _fuse(speed, yaw_rate, geom, trailer_yaw=planted, trailer_yaw_std=std)
+    assert not bool(jnp.any(out.rejected[:, 3])) and bool(jnp.all(out.used[bad, 4]))
+    after = slice(30, 36)
+    assert np.abs(np.asarray(out.x[after, fusion.BETA]) - truth["beta"][after]).max() < 0.01
+    with pytest.raises(ValueError, match="trailer_yaw_std"):
+        fusion.fuse(speed, yaw_rate, geom, trailer_yaw=planted, trailer_yaw_std=std[:-1])
 
 
 def test_gated_update_likelihood_beyond_the_gate():
