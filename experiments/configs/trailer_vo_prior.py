@@ -6,17 +6,18 @@ Run:
     python -m experiments.eval --run runs/trailer_vo_prior --split val
 
 The prior input ``kin`` of every frame holds the online articulation of the row "Hitch kinematics
-+ trailer-camera yaw (vision, no GNSS)" (``runner.trailer_vo_articulation``: OpenCV's essential
-matrix on the three trailer cameras, the start it implies, the odometry integrated from it) in
-place of the prior from zero. The rest is ``default``. Its increments are measured once per
++ trailer-camera yaw (vision, no GNSS)" (``runner.trailer_vo_articulation``: the trailer cameras'
+yaw under the trailer's wheel constraint, the start it implies, the odometry integrated from it)
+in place of the prior from zero. The rest is ``default``. Its increments are measured once per
 export into runs/trailer_vo (about 4 minutes for data/default on 2 cores); the streaming calibrator
 refuses such a run (its prior starts at zero), ``experiments.eval`` scores it.
 
-Expected on the 2-core CPU (2026-12-22): 1,728 training steps in about 2.7 min, then on val
-(`python -m experiments.eval --run runs/trailer_vo_prior --split val`) static 1.259 m / 0.103 rad,
-dCAP 0.241 m / 0.022 rad: no better than the default's 0.248 and far behind the 0.087 m of the
-trailer-camera row it is given (its U-turn 2.30 m). Not adopted; the test split was not scored
-(docs/results.md, ``pose_default_val_vo_prior``).
+Expected on the 2-core CPU (2026-12-24, shared with other jobs): 1,728 training steps in about 5
+min, then on val (`python -m experiments.eval --run runs/trailer_vo_prior --split val`) static
+1.259 m / 0.103 rad, dCAP 0.066 m / 0.006 rad, the best val row (the cue alone 0.093 m, dCAP from
+zero 0.237). On test, scored once: 0.189 m / 0.018 rad, against 0.148 m for the cue alone and
+0.550 m for dCAP from zero (docs/results.md, ``pose_default_val_vo`` and ``pose_default_test_vo``).
+With session 7's essential-matrix cue the same config gave val 0.241 m.
 """
 
 import dataclasses
