@@ -14,7 +14,7 @@ NOTEBOOK = ROOT / "experiments" / "notebooks" / "quickstart.ipynb"
 @pytest.mark.slow
 def test_quickstart_runs_and_shows_its_outputs(tmp_path, monkeypatch):
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    # The kernel compiles as the suite's processes do (fast_compile: the same bits, the dCAP init of
+    # The kernel compiles as the suite's processes do (fast_compile: the same random bits, the dCAP init of
     # the untrained branch in 4 s instead of 12 s), from an IPython startup file that leaves no name
     # behind in the notebook's namespace.
     startup = tmp_path / "ipython" / "profile_default" / "startup"
