@@ -23,3 +23,11 @@ def unroll_cpu_threefry() -> bool:
     except (ImportError, AttributeError):
         return False
     return True
+
+
+def roll_cpu_threefry() -> None:
+    """Back to JAX's own lowering (the while loop), for programs that compile faster with it."""
+    from jax._src.interpreters import mlir
+    from jax._src.random import threefry2x32 as t2
+
+    mlir.register_lowering(t2.threefry2x32_p, t2._threefry2x32_cpu_lowering_rule, platform="cpu")

@@ -14,6 +14,17 @@ R, V = 30.0, 6.0
 simulate = jax.jit(gnss.simulate_gnss_imu, static_argnames="config")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _rolled_threefry():
+    """JAX's own threefry lowering for this file: ``simulate_gnss_imu`` compiles in 7.5 s with it,
+    16 s with the suite's unrolled one (fast_compile); the file's compile 17-19 s against 23 s."""
+    from fast_compile import roll_cpu_threefry, unroll_cpu_threefry
+
+    roll_cpu_threefry()
+    yield
+    unroll_cpu_threefry()
+
+
 @pytest.fixture(scope="module")
 def circle():
     # Steady left turn; after ~60 frames the trailer has settled to a constant articulation.
