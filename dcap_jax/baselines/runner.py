@@ -560,10 +560,10 @@ def camera_range(per_camera: np.ndarray) -> np.ndarray:
     """``(T - 1,)``: the range (max - min) of the cameras' increments ``(C, T - 1)`` at each step, 0
     where fewer than two measured."""
     per_camera = np.asarray(per_camera, np.float64)
-    n = np.isfinite(per_camera).sum(0)
-    with np.errstate(invalid="ignore"):
-        rng = np.nanmax(np.where(n >= 2, per_camera, 0.0), 0) - np.nanmin(np.where(n >= 2, per_camera, 0.0), 0)
-    return np.where(n >= 2, rng, 0.0)
+    two = np.isfinite(per_camera).sum(0) >= 2
+    # Steps with fewer than two cameras are zeroed first: no all-NaN column reaches nanmax.
+    p = np.where(two, per_camera, 0.0)
+    return np.where(two, np.nanmax(p, 0) - np.nanmin(p, 0), 0.0)
 
 
 def increment_std(per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
@@ -661,9 +661,10 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
         T_mount = mounts.get(s.trailer_type)
         if T_mount is None:
             T_mount = mounts[nearest_trailer_type(s.trailer_type, mounts)]
+        # Only the wheel constraint reads the travel (a hitch-kinematics run per scene).
+        travel = trailer_axle_travel(s, start_shrink) if cfg.method == "nonholonomic" else None
         out[s.name] = trailer_vo.scene_camera_increments(split.index.image_paths[s.rows][:, cams],
-                                                         split.index.K[s.rows[0]][cams], T_mount, cfg,
-                                                         travel=trailer_axle_travel(s, start_shrink))
+                                                         split.index.K[s.rows[0]][cams], T_mount, cfg, travel=travel)
     if cache and set(out) - set(have):
         os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
         tmp = f"{cache}.tmp.npz"

@@ -60,7 +60,7 @@ class VOConfig:
     # local optimization) or "ransac" (the classic 5-point RANSAC, no refinement on the inliers);
     # or "planar" (:func:`planar_yaw`: yaw and heading of a planar motion, 2 degrees of freedom), or
     # "nonholonomic" (:func:`nonholonomic_yaw`: the yaw alone, the translation following from it and the
-    # odometry's travel through the trailer's axle, 1 degree of freedom).
+    # trailer axle's travel, 1 degree of freedom).
     method: str = "nonholonomic"
     planar_max_yaw: float = 0.15  # rad per frame searched by "planar"
     planar_max_heading: float = 0.3  # rad: the translation's direction off the body's x axis
@@ -155,12 +155,18 @@ def _rz(theta: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def _planar_cost(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray, t: np.ndarray, thr: float) -> np.ndarray:
-    """MSAC cost ``(len(theta), A)`` of planar motions: yaw ``theta (K,)`` and unit translations ``t``
-    ``(K or 1, A, 3)`` (per yaw, or shared by all). Coplanarity of ``f_a``, ``R f_b`` and ``t``: the
-    residual is ``t . (f_a x R f_b)`` (unit bearings: about the epipolar angle), truncated at ``thr``."""
-    n = np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))  # (K, N, 3)
-    r = np.einsum("kni,kai->kna", n, np.broadcast_to(t, (len(theta), *t.shape[1:])))  # (K, N, A)
+def _normals(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``f_a x R_z(theta) f_b`` ``(K, N, 3)`` for unit bearings ``(N, 3)`` and yaws ``theta (K,)``: the
+    normal of each match's epipolar plane, which the translation must lie in."""
+    return np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))
+
+
+def _planar_cost(fa: np.ndarray, fb: np.ndarray, theta: np.ndarray, alpha: np.ndarray, thr: float) -> np.ndarray:
+    """MSAC cost ``(len(theta), len(alpha))`` of the planar motions: yaw ``theta``, translation
+    ``(cos alpha, sin alpha, 0)``. Coplanarity of ``f_a``, ``R f_b`` and ``t``: the residual is
+    ``t . (f_a x R f_b)`` (unit bearings: about the epipolar angle), truncated at ``thr``."""
+    n = _normals(fa, fb, theta)
+    r = n[..., 0, None] * np.cos(alpha) + n[..., 1, None] * np.sin(alpha)  # (K, N, A)
     return np.minimum(r**2, thr**2).sum(1)
 
 
@@ -210,10 +216,10 @@ def planar_yaw(feats_a, feats_b, K: np.ndarray, R_body_cam: np.ndarray, cfg: VOC
     thr = cfg.ransac_px / float(K[0, 0])
     h = cfg.planar_max_heading
     alpha = np.concatenate([np.linspace(-h, h, 31), np.pi + np.linspace(-h, h, 31)])
-    t = np.stack([np.cos(alpha), np.sin(alpha), np.zeros_like(alpha)], -1)[None]  # (1, A, 3)
-    theta = _grid_yaw(lambda th: _planar_cost(fa, fb, th, t, thr).min(1), cfg.planar_max_yaw)
-    t_best = t[0, np.argmin(_planar_cost(fa, fb, np.array([theta]), t, thr)[0])]
-    n_in = int(np.sum(np.abs(np.cross(fa, fb @ _rz(np.array(theta)).T) @ t_best) < thr))
+    theta = _grid_yaw(lambda th: _planar_cost(fa, fb, th, alpha, thr).min(1), cfg.planar_max_yaw)
+    a_best = alpha[np.argmin(_planar_cost(fa, fb, np.array([theta]), alpha, thr)[0])]
+    n = _normals(fa, fb, np.array([theta]))[0]
+    n_in = int(np.sum(np.abs(n[:, 0] * np.cos(a_best) + n[:, 1] * np.sin(a_best)) < thr))
     return (theta, n_in) if n_in >= cfg.min_matches else fail
 
 
@@ -236,7 +242,7 @@ def _arc_residuals(fa, fb, theta: np.ndarray, travel: float, o: np.ndarray) -> n
     rotation's ``|f_a x R f_b|``."""
     d = arc_displacement(theta, travel, o)
     norm = np.linalg.norm(d, axis=-1, keepdims=True)
-    n = np.cross(fa[None], np.einsum("kij,nj->kni", _rz(theta), fb))  # (K, N, 3)
+    n = _normals(fa, fb, theta)
     moving = norm > 1e-6
     return np.where(moving, np.abs(np.einsum("kni,ki->kn", n, d / np.where(moving, norm, 1.0))),
                     np.linalg.norm(n, axis=-1))
@@ -256,9 +262,10 @@ def nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, tr
     Behind a trailer the cameras look along the motion at a near-planar, distant scene, where a
     free translation trades sideways motion for rotation: the essential matrix (5 degrees of
     freedom) and the free heading of :func:`planar_yaw` give up part of the yaw there. The travel
-    comes from the tractor's wheel odometry (the trailer axle covers slightly less on a turn); a
-    10 % error in it tilts the translation by under 0.02 rad for a camera 3 m behind the axle. The
-    yaw is searched on :func:`_grid_yaw` with the MSAC cost of :func:`_arc_residuals` at ``ransac_px``.
+    is the trailer axle's (:func:`dcap_jax.baselines.runner.trailer_axle_travel`: on a U-turn about
+    half the tractor's); a 10 % error in it tilts the translation by under 0.02 rad for a camera
+    3 m behind the axle. The yaw is searched on :func:`_grid_yaw` with the MSAC cost of
+    :func:`_arc_residuals` at ``ransac_px``.
     """
     fail = float("nan"), 0
     m = _matches(feats_a, feats_b, cfg, K)

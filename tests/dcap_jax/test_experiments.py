@@ -534,7 +534,9 @@ def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypat
     calls = []
 
     def fake(paths, K, T, cfg, travel=None):
-        assert T.shape == (3, 4, 4) and travel.shape == (len(paths) - 1,)
+        # The trailer axle's travel goes to the wheel constraint (the default) and to no other method.
+        assert T.shape == (3, 4, 4)
+        assert travel.shape == (len(paths) - 1,) if cfg.method == "nonholonomic" else travel is None
         calls.append(cfg)
         return np.full((3, len(paths) - 1), float(len(calls)))
 
