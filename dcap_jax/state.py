@@ -6,7 +6,7 @@ the optimizer and the fresh state. Shared by :mod:`dcap_jax.train` (the steps an
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -103,16 +103,24 @@ def init_params(model_cfg: Any, example_batch: dict, init_key: jax.Array) -> Any
     return dcap.DCAP(model_cfg).init(init_key, images, ego, valid, **extra_inputs(example_batch))
 
 
-def create_train_state(spec: StepSpec, example_batch: dict, seed: int) -> TrainState:
-    """Fresh state: model params from ``seed`` and an optimizer state. Jit it with out_shardings.
+def init_optimizer(spec: StepSpec, params: Any) -> Any:
+    """The optimizer state of :func:`make_optimizer` for ``params``."""
+    return make_optimizer(spec).init(params)
 
-    ``example_batch`` needs the shapes of one batch (a batch of size 1 is enough).
+
+def create_train_state(spec: StepSpec, example_batch: dict, seed: int, init: Callable = init_params,
+                       init_opt: Callable = init_optimizer) -> TrainState:
+    """Fresh state: model params from ``seed`` and an optimizer state.
+
+    ``example_batch`` needs the shapes of one batch (a batch of size 1 is enough). ``init`` and
+    ``init_opt`` stand in for :func:`init_params` and :func:`init_optimizer` (e.g. their jitted
+    programs, ``train.init_state_jit``).
     """
     init_key, run_key = jax.random.split(jax.random.PRNGKey(seed))
-    params = init_params(spec.model, example_batch, init_key)
+    params = init(spec.model, example_batch, init_key)
     return TrainState(
         params=params,
-        opt_state=make_optimizer(spec).init(params),
+        opt_state=init_opt(spec, params),
         step=jnp.zeros((), jnp.int32),
         rng=run_key,
         spec=spec,

@@ -46,6 +46,7 @@ from dcap_jax.state import (
     TrainState,
     create_train_state,
     extra_inputs,
+    init_optimizer,
     init_params,
     learning_rate_schedule,
     make_optimizer,
@@ -242,17 +243,14 @@ init_params_jit = jax.jit(init_params, static_argnums=0)
 """``state.init_params`` compiled (eager initialisation rounds differently in the last bits): one
 program per model config and input shapes, whatever the optimizer, loss or seed (configs that differ
 only in what is trained, ``frozen_encoder``, give the same program: a persistent cache shares it)."""
-_init_opt_state_jit = jax.jit(lambda spec, params: make_optimizer(spec).init(params), static_argnums=0)
+_init_opt_state_jit = jax.jit(init_optimizer, static_argnums=0)
 
 
 def init_state_jit(spec: StepSpec, example_batch: dict, seed: int) -> TrainState:
     """``create_train_state``, compiled: the parameters and the optimizer state as two programs, so
     that runs of one model with other optimizers, losses or seeds share the costly first (Flax's
     init of the model). The same bits as the one jitted ``create_train_state``."""
-    init_key, run_key = jax.random.split(jax.random.PRNGKey(seed))
-    params = init_params_jit(spec.model, example_batch, init_key)
-    return TrainState(params=params, opt_state=_init_opt_state_jit(spec, params), step=jnp.zeros((), jnp.int32),
-                      rng=run_key, spec=spec)
+    return create_train_state(spec, example_batch, seed, init=init_params_jit, init_opt=_init_opt_state_jit)
 
 
 def initialize_distributed(cfg: TrainConfig) -> None:
