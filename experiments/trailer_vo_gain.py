@@ -27,10 +27,15 @@ from dcap_jax.baselines import runner, trailer_vo
 from dcap_jax.stt4at import rig
 
 
+def _measured_and_true(split: runner.Split, increments: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The split's per-camera increments ``(3, N)`` and the true trailer yaw increments ``(N,)``."""
+    M = np.concatenate([np.asarray(increments[s.name], np.float64) for s in split.scenes], 1)
+    return M, np.concatenate([runner.true_trailer_yaw_increments(split, s) for s in split.scenes])
+
+
 def gains(split: runner.Split, increments: dict[str, np.ndarray], min_turn: float) -> dict[str, tuple[float, float]]:
     """``{camera or "median of three": (median gain, share of turning frames measured)}``."""
-    M = np.concatenate([np.asarray(increments[s.name], np.float64) for s in split.scenes], 1)
-    tr = np.concatenate([runner.true_trailer_yaw_increments(split, s) for s in split.scenes])
+    M, tr = _measured_and_true(split, increments)
     turning = np.abs(tr) > min_turn
     if not turning.any():
         raise ValueError(f"split {split.name!r} has no frame turning by more than {min_turn} rad")
@@ -44,8 +49,7 @@ def gains(split: runner.Split, increments: dict[str, np.ndarray], min_turn: floa
 def increment_errors(split: runner.Split, increments: dict[str, np.ndarray], min_turn: float) -> dict[str, float]:
     """RMS error (rad) of the median of three against the true yaw increments: ``{"all": ...,
     "turning": ...}`` (frames turning by more than ``min_turn`` rad), over the frames measured."""
-    M = np.concatenate([np.asarray(increments[s.name], np.float64) for s in split.scenes], 1)
-    tr = np.concatenate([runner.true_trailer_yaw_increments(split, s) for s in split.scenes])
+    M, tr = _measured_and_true(split, increments)
     err = trailer_vo.trailer_yaw_increments(M) - tr
     ok = np.isfinite(err)
     turning = ok & (np.abs(tr) > min_turn)
