@@ -13,8 +13,20 @@ With ``pose_head="hitch"`` or ``kinematic_prior`` the calibrator needs the truck
 ``dcap_jax.baselines.runner.workshop_geometry``); with ``kinematic_prior`` it also carries the
 off-axle-hitch articulation integrated from every ego motion since the stream started, the state
 that the training data precomputes with :func:`dcap_jax.baselines.hitch.kinematic_prior` (same step,
-same result). With ``cold_start="prior"`` the first step of a stream (no history yet) returns the
-straight truck through the lever arms, the workshop calibration, instead of the network's pose.
+same result). A run trained with ``data.kinematic_start="trailer_vo"`` (``make train``'s default)
+starts its prior where the trailer's own cameras put it: the calibrator then takes a
+:class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` and, each frame, the trailer cameras'
+grayscale images at the export's resolution and the tractor's wheel odometry and gyro::
+
+    cue = runner.trailer_yaw_cue("data/default", trailer_type)   # fitted on the training split
+    calib = load_calibrator("runs/default", geometry=geom, trailer_cue=cue)
+    T_front_rear = calib.step(images_t, ego_t, trailer_images_t=gray3, odometry_t=(speed, yaw_rate))
+
+The prior's articulation is then the cue's, its sensitivity still the ego motion's, as in the
+training data (:func:`dcap_jax.truck_inputs.truck_inputs`).
+
+With ``cold_start="prior"`` the first step of a stream (no history yet) returns the straight truck
+through the lever arms, the workshop calibration, instead of the network's pose.
 """
 
 from __future__ import annotations
@@ -27,6 +39,7 @@ import numpy as np
 from flax import struct
 
 from dcap_jax.baselines import hitch
+from dcap_jax.baselines.trailer_vo import TrailerYawCue
 from dcap_jax.models.dcap import DCAP, DCAPConfig, needs_arms
 from dcap_jax.stt4at import geometry
 
@@ -63,10 +76,13 @@ def calibrator_step(
     ego_motion: jax.Array,
     camera_mask: jax.Array,
     truck: jax.Array | None = None,
+    cue_beta: jax.Array | None = None,
 ) -> tuple[CalibratorState, jax.Array]:
     """One streaming step. ``frame`` is ``(S, H, W, 3)`` images, or ``(S, C)`` tokens with
     ``cfg.token_input``; ``ego_motion (3,)``; ``camera_mask (S,)`` bool; ``truck`` the lever arms
-    ``(2, 4, 4)`` and ``(M, L2)`` as ``(arms, ml)`` where the config needs them.
+    ``(2, 4, 4)`` and ``(M, L2)`` as ``(arms, ml)`` where the config needs them; ``cue_beta ()``
+    the trailer cameras' articulation, which replaces the prior's from zero in what the network
+    sees (the state keeps the prior from zero, whose sensitivity the network still reads).
     -> ``(state, pose_enc (I, 7))``."""
     model = DCAP(cfg)
     ego_motion = ego_motion.astype(jnp.float32)
@@ -78,7 +94,8 @@ def calibrator_step(
         stepped = hitch.kinematic_prior_step(state.kin, ego_motion, ml[0], ml[1])
         new_kin = jnp.where(state.started, stepped, jnp.array([0.0, 1.0], jnp.float32))
         arms = arms[None]
-        kin = new_kin[None] if cfg.kinematic_prior else None
+        seen = new_kin if cue_beta is None else new_kin.at[0].set(jnp.asarray(cue_beta, jnp.float32))
+        kin = seen[None] if cfg.kinematic_prior else None
     mask = camera_mask[None]
     if cfg.token_input:
         tokens = frame[None, None].astype(jnp.float32)
@@ -103,15 +120,21 @@ class DynamicCalibrator:
 
     ``model_cfg`` and ``params`` (the variables returned by ``DCAP(model_cfg).init`` or a trained
     checkpoint); ``geometry`` the truck's :class:`~dcap_jax.baselines.hitch.HitchGeometry`
-    (required with ``pose_head="hitch"`` or ``kinematic_prior``). Inputs are validated on the host
-    before the jitted step runs.
+    (required with ``pose_head="hitch"`` or ``kinematic_prior``); ``trailer_cue`` the trailer
+    cameras' :class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` for a run trained with
+    ``data.kinematic_start="trailer_vo"`` (it needs ``kinematic_prior``). Inputs are validated on
+    the host before the jitted step runs.
     """
 
-    def __init__(self, model_cfg: DCAPConfig, params, geometry: hitch.HitchGeometry | None = None):
+    def __init__(self, model_cfg: DCAPConfig, params, geometry: hitch.HitchGeometry | None = None,
+                 trailer_cue: TrailerYawCue | None = None):
         model_cfg.validate()
         if needs_arms(model_cfg) and geometry is None:
             raise ValueError(f"pose_head={model_cfg.pose_head!r} / kinematic_prior={model_cfg.kinematic_prior} "
                              "need the truck's HitchGeometry (dcap_jax.baselines.runner.workshop_geometry)")
+        if trailer_cue is not None and not model_cfg.kinematic_prior:
+            raise ValueError("trailer_cue feeds the kinematic prior, and this model has kinematic_prior=False")
+        self.trailer_cue = trailer_cue
         self.cfg = model_cfg
         self.params = params
         self.truck = None
@@ -120,16 +143,23 @@ class DynamicCalibrator:
                           jnp.stack([geometry.hitch_offset, geometry.trailer_wheelbase]).astype(jnp.float32))
         self.state = initial_state(model_cfg)
         self.last_pose_enc: np.ndarray | None = None  # (I, 7) of the latest step, all iterations
+        if trailer_cue is not None:
+            trailer_cue.reset()  # a cue that saw another stream must not carry its start fit over
 
     def reset(self) -> None:
         """Forget the history (a new sequence, or a trailer was re-hitched)."""
         self.state = initial_state(self.cfg)
         self.last_pose_enc = None
+        if self.trailer_cue is not None:
+            self.trailer_cue.reset()
 
-    def step(self, images_t, ego_motion_t, camera_mask=None) -> np.ndarray:
+    def step(self, images_t, ego_motion_t, camera_mask=None, trailer_images_t=None, odometry_t=None) -> np.ndarray:
         """``images_t (S, H, W, 3)`` in [0, 1] (``(S, C)`` tokens with ``token_input``),
         ``ego_motion_t (3,)`` = (dx, dy, dyaw) from the previous frame in its tractor frame
-        (ignored on the first frame), ``camera_mask (S,)`` bool or None -> ``T_front_rear (4, 4)``."""
+        (ignored on the first frame), ``camera_mask (S,)`` bool or None -> ``T_front_rear (4, 4)``.
+        With a ``trailer_cue``: ``trailer_images_t`` the trailer cameras' grayscale ``(H, W)`` uint8
+        frames at the export's resolution (None for a missing one) and ``odometry_t`` = (wheel
+        speed m/s, gyro yaw rate rad/s) of this frame."""
         frame = np.asarray(images_t)
         ego = np.asarray(ego_motion_t)
         cfg = self.cfg
@@ -157,23 +187,33 @@ class DynamicCalibrator:
                 raise ValueError(f"camera_mask must be ({cfg.num_cams},) bool, got {mask.shape} {mask.dtype}")
             if not mask.any():
                 raise ValueError("camera_mask marks every camera missing")
-        self.state, pose_enc = calibrator_step(cfg, self.params, self.state, frame, ego, mask, self.truck)
+        cue_beta = None
+        if self.trailer_cue is not None:
+            if trailer_images_t is None or odometry_t is None or np.shape(odometry_t) != (2,):
+                raise ValueError("this calibrator's prior starts from its trailer cameras: step needs trailer_images_t "
+                                 "(the trailer cameras' grayscale frames) and odometry_t = (speed, yaw_rate)")
+            cue_beta = np.float32(self.trailer_cue.step(trailer_images_t, *odometry_t))
+        self.state, pose_enc = calibrator_step(cfg, self.params, self.state, frame, ego, mask, self.truck, cue_beta)
         self.last_pose_enc = np.asarray(pose_enc)
         return np.asarray(geometry.encoding_to_pose(pose_enc[-1]))
 
 
-def load_calibrator(run_dir: str, step: int | str = "best",
-                    geometry: hitch.HitchGeometry | None = None) -> DynamicCalibrator:
+def load_calibrator(run_dir: str, step: int | str = "best", geometry: hitch.HitchGeometry | None = None,
+                    trailer_cue: TrailerYawCue | None = None) -> DynamicCalibrator:
     """The streaming calibrator of a training run's checkpoint (``"best"``, ``"latest"`` or a step).
 
     The network is rebuilt from the config stored inside the checkpoint, so this needs only the
-    run folder, not the config file that trained it (and ``geometry`` where the config needs it).
+    run folder, not the config file that trained it (and ``geometry`` where the config needs it,
+    ``trailer_cue`` where it was trained with ``data.kinematic_start="trailer_vo"``).
     """
     from dcap_jax.checkpoint import load_params
 
     params, model_cfg, cfg, _ = load_params(run_dir, step)
-    if cfg.data.kinematic_start != "zero":
-        raise ValueError(f"{run_dir} was trained with data.kinematic_start={cfg.data.kinematic_start!r}; the streaming "
-                         "calibrator carries the kinematic prior from zero only (score the run with "
-                         "python -m experiments.eval)")
-    return DynamicCalibrator(model_cfg, params, geometry)
+    start = cfg.data.kinematic_start
+    if start == "trailer_vo" and trailer_cue is None:
+        raise ValueError(f"{run_dir} was trained with data.kinematic_start='trailer_vo': pass trailer_cue="
+                         "dcap_jax.baselines.runner.trailer_yaw_cue(<export>, <trailer type>)")
+    if start == "zero" and trailer_cue is not None:
+        raise ValueError(f"{run_dir} was trained with data.kinematic_start='zero' (the prior from zero): it takes no "
+                         "trailer_cue")
+    return DynamicCalibrator(model_cfg, params, geometry, trailer_cue)

@@ -228,6 +228,13 @@ def _rk4(beta, v0, w0, v1, w1, geom, dt):
     return beta + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def hitch_kinematics_step(beta: jax.Array, v0: jax.Array, w0: jax.Array, v1: jax.Array, w1: jax.Array,
+                          geom: HitchGeometry, dt: float = 0.1) -> jax.Array:
+    """One frame of :func:`hitch_kinematics`: the articulation at the next frame from ``beta`` and
+    the odometry (speed, yaw rate) at both frames, interpolated linearly between them."""
+    return _rk4(beta, v0, w0, v1, w1, geom, dt)
+
+
 def hitch_kinematics(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, dt: float = 0.1,
                      beta0: jax.Array | float = 0.0) -> jax.Array:
     """Articulation ``(T,)`` integrated from tractor odometry ``speed (T,)``, ``yaw_rate (T,)``.
@@ -292,6 +299,41 @@ START_GRID = np.linspace(-1.5, 1.5, 3001)
 """Candidate start articulations of :func:`start_from_trailer_yaw` (rad, 1 mrad apart)."""
 
 
+@struct.dataclass
+class StartFit:
+    """The state of :func:`start_fit_step`: every candidate start carried to the last frame."""
+
+    starts: jax.Array  # (G,) rad, the candidate start articulations
+    beta: jax.Array  # (G,) rad, each candidate's articulation at the last frame
+    prior: jax.Array  # (G,) the Gaussian prior's cost of each start
+    misfit: jax.Array  # (G,) the Huber loss of the increments so far
+
+
+def start_fit_init(prior_mean: jax.Array | float, prior_std: jax.Array | float, grid: np.ndarray = START_GRID,
+                   dtype=jnp.float32) -> tuple[StartFit, jax.Array]:
+    """Frame 0 of :func:`start_from_trailer_yaw`: ``(state, beta_0)``, the start the prior alone picks."""
+    starts = jnp.asarray(grid, dtype)
+    prior = 0.5 * ((starts - prior_mean) / prior_std) ** 2
+    state = StartFit(starts=starts, beta=starts, prior=prior, misfit=jnp.zeros_like(starts))
+    return state, starts[jnp.argmin(prior)]
+
+
+def start_fit_step(state: StartFit, odometry: jax.Array, dyaw_trailer: jax.Array, meas_std: jax.Array | float,
+                   geom: HitchGeometry, dt: float = 0.1, huber: float = 3.0) -> tuple[StartFit, jax.Array, jax.Array]:
+    """One frame of :func:`start_from_trailer_yaw`, online: ``odometry (4,)`` = (v0, w0, v1, w1), the
+    tractor's speed and yaw rate at the previous frame and this one; ``dyaw_trailer ()`` the
+    trailer's measured yaw change between them (NaN: none) with its std ``meas_std``.
+    -> ``(state, beta_t, start_t)``."""
+    v0, w0, v1, w1 = odometry
+    beta = _rk4(state.beta, v0, w0, v1, w1, geom, dt)
+    r = (dyaw_trailer - (0.5 * (w1 + w0) * dt - (beta - state.beta))) / meas_std
+    a = jnp.abs(r)
+    loss = jnp.where(a <= huber, 0.5 * r**2, huber * (a - 0.5 * huber))
+    misfit = state.misfit + jnp.where(jnp.isfinite(dyaw_trailer), loss, 0.0)
+    best = jnp.argmin(state.prior + misfit)
+    return state.replace(beta=beta, misfit=misfit), beta[best], state.starts[best]
+
+
 def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: jax.Array, geom: HitchGeometry,
                            prior_mean: jax.Array | float, prior_std: float | jax.Array,
                            meas_std: float | jax.Array, dt: float = 0.1, huber: float = 3.0,
@@ -300,25 +342,26 @@ def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: 
 
     ``speed (T,)``, ``yaw_rate (T,)``: the tractor's odometry; ``dyaw_trailer (T - 1,)``: the
     trailer's yaw change from frame t to t + 1 (:mod:`dcap_jax.baselines.trailer_vo`; NaN where
-    none was measured). For every candidate start ``b`` of ``grid`` the hitch model gives the
-    articulation ``beta(t; b)`` (:func:`hitch_kinematics`) and so the trailer's yaw change
-    ``dyaw_tractor(t) - (beta(t + 1; b) - beta(t; b))`` (:func:`trailer_yaw_change`).
-    The start at frame t minimizes, over the increments up to t, the Huber loss (``huber`` in units
-    of ``meas_std``) of the misfit plus a Gaussian prior ``N(prior_mean, prior_std^2)`` (e.g.
-    :func:`steady_state_start`); the articulation at t is ``beta(t; start_t)``. Causal: frame t
-    reads nothing later, as a streaming calibrator must. Returns ``(beta (T,), start (T,))``. Pure
-    and jit-able (``dt``, ``grid`` static).
+    none was measured); ``meas_std`` its std, scalar or ``(T - 1,)``. For every candidate start
+    ``b`` of ``grid`` the hitch model gives the articulation ``beta(t; b)`` (:func:`hitch_kinematics`'
+    RK4) and so the trailer's yaw change ``dyaw_tractor(t) - (beta(t + 1; b) - beta(t; b))``
+    (:func:`trailer_yaw_change`). The start at frame t minimizes, over the increments up to t, the
+    Huber loss (``huber`` in units of ``meas_std``) of the misfit plus a Gaussian prior
+    ``N(prior_mean, prior_std^2)`` (e.g. :func:`steady_state_start`); the articulation at t is
+    ``beta(t; start_t)``. Causal: :func:`start_fit_init` and a scan of :func:`start_fit_step`, the
+    steps a streaming calibrator takes frame by frame (:class:`dcap_jax.baselines.trailer_vo.TrailerYawCue`).
+    Returns ``(beta (T,), start (T,))``. Pure and jit-able (``dt``, ``grid`` static).
     """
     if speed.shape != yaw_rate.shape or speed.ndim != 1 or dyaw_trailer.shape != (speed.shape[0] - 1,):
         raise ValueError(f"start_from_trailer_yaw: speed, yaw_rate (T,) and dyaw_trailer (T - 1,) required, got "
                          f"{speed.shape}, {yaw_rate.shape} and {dyaw_trailer.shape}")
-    starts = jnp.asarray(grid, speed.dtype)
-    betas = jax.vmap(lambda b: hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=b))(starts)  # (G, T)
-    r = (dyaw_trailer[None] - trailer_yaw_change(yaw_rate, betas, dt)) / meas_std  # (G, T - 1)
-    a = jnp.abs(r)
-    loss = jnp.where(a <= huber, 0.5 * r**2, huber * (a - 0.5 * huber))
-    loss = jnp.where(jnp.isfinite(dyaw_trailer)[None], loss, 0.0)
-    prior = 0.5 * ((starts - prior_mean) / prior_std) ** 2
-    cost = prior[:, None] + jnp.concatenate([jnp.zeros_like(loss[:, :1]), jnp.cumsum(loss, axis=1)], axis=1)
-    best = jnp.argmin(cost, axis=0)  # (T,)
-    return jnp.take_along_axis(betas, best[None], axis=0)[0], starts[best]
+    state, beta0 = start_fit_init(prior_mean, prior_std, grid, speed.dtype)
+    odometry = jnp.stack([speed[:-1], yaw_rate[:-1], speed[1:], yaw_rate[1:]], -1)
+    meas_std = jnp.broadcast_to(jnp.asarray(meas_std, speed.dtype), dyaw_trailer.shape)
+
+    def step(s, inputs):
+        s, beta, start = start_fit_step(s, *inputs, geom, dt=dt, huber=huber)
+        return s, (beta, start)
+
+    _, (beta, start) = jax.lax.scan(step, state, (odometry, dyaw_trailer, meas_std))
+    return jnp.concatenate([beta0[None], beta]), jnp.concatenate([state.starts[jnp.argmin(state.prior)][None], start])

@@ -36,7 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcap_jax import metrics
-from dcap_jax.baselines import hitch, kalman, static
+from dcap_jax.baselines import hitch, kalman, static, trailer_vo
+from dcap_jax.baselines.trailer_vo import TrailerVOFit, camera_range, increment_std
 from dcap_jax.stt4at import geometry as geo
 
 log = logging.getLogger(__name__)
@@ -541,40 +542,6 @@ def align_normalized(poses: dict[str, np.ndarray], split: Split,
 # Vision without learning: the trailer's cameras' yaw increments pin the clip's start articulation
 
 
-@dataclasses.dataclass(frozen=True)
-class TrailerVOFit:
-    """What :func:`trailer_vo_baseline` fits on the training clips: the start prior (``shrink`` times
-    the steady state, with the spread of the true starts around it) and the spread of the measured
-    yaw increments around those the hitch model gives from the true start."""
-
-    shrink: float
-    prior_std: float  # rad
-    meas_std: float  # rad per frame: one robust spread for every increment (the fused filter's)
-    # The per-frame spread :func:`increment_std` gives the start fit: sqrt(floor^2 + (gain x the
-    # three cameras' range)^2); gain 0 keeps meas_std for every frame.
-    spread_floor: float = 0.0  # rad per frame
-    spread_gain: float = 0.0
-
-
-def camera_range(per_camera: np.ndarray) -> np.ndarray:
-    """``(T - 1,)``: the range (max - min) of the cameras' increments ``(C, T - 1)`` at each step, 0
-    where fewer than two measured."""
-    per_camera = np.asarray(per_camera, np.float64)
-    two = np.isfinite(per_camera).sum(0) >= 2
-    # Steps with fewer than two cameras are zeroed first: no all-NaN column reaches nanmax.
-    p = np.where(two, per_camera, 0.0)
-    return np.where(two, np.nanmax(p, 0) - np.nanmin(p, 0), 0.0)
-
-
-def increment_std(per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
-    """``(T - 1,)`` rad: the std the start fit gives each measured increment. Where the three cameras
-    disagree the median is less sure (on the training clips the RMS error grows from 0.66 mrad
-    where they agree within 1.5 mrad to 3.2 mrad where they differ by over 6)."""
-    if fit.spread_gain <= 0.0:
-        return np.full(np.shape(per_camera)[-1], fit.meas_std)
-    return np.sqrt(fit.spread_floor**2 + (fit.spread_gain * camera_range(per_camera)) ** 2)
-
-
 SPREAD_FLOORS = np.geomspace(5e-5, 2e-3, 41)  # rad per frame
 SPREAD_GAINS = np.linspace(0.0, 1.5, 31)
 
@@ -642,7 +609,6 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
     """
     import os
 
-    from dcap_jax.baselines import trailer_vo
     from dcap_jax.stt4at import rig
 
     cfg = cfg or trailer_vo.VOConfig()
@@ -686,8 +652,6 @@ _kinematics_jit = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
 
 
 def _vo_inputs(s: SceneData, per_camera: np.ndarray):
-    from dcap_jax.baselines import trailer_vo
-
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return f32(s.speed), f32(s.yaw_rate), f32(trailer_vo.trailer_yaw_increments(per_camera))
 
@@ -740,8 +704,6 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
     faulted copy's val split, its mounts measured on the clean training split)."""
     import os
 
-    from dcap_jax.baselines import trailer_vo
-
     mounts = trailer_camera_mounts(train.root, "train")
     shrink = fit_start_shrink(train)
     increments: dict[str, np.ndarray] = {}
@@ -767,6 +729,24 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[st
     others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
     increments, fit = measure_trailer_vo(train, others, cache)
     return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
+
+
+def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE, K: np.ndarray | None = None
+                    ) -> trailer_vo.TrailerYawCue:
+    """The online :class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` of :func:`trailer_vo_articulation`
+    for a truck of ``trailer_type`` (the nearest known type stands in for one training lacks): its
+    mounts, geometry and :class:`TrailerVOFit` from the training split of the export at ``root``
+    (its increments read from, or measured into, ``cache``); ``K (3, 3, 3)`` the trailer cameras'
+    intrinsics (default: the export's, on its first frame)."""
+    from dcap_jax.stt4at import rig
+
+    train = load_split(root, "train")
+    _, fit = measure_trailer_vo(train, (), cache)
+    mounts = trailer_camera_mounts(root, "train")
+    geoms = {s.trailer_type: s.geometry for s in train.scenes}
+    known = trailer_type if trailer_type in mounts else nearest_trailer_type(trailer_type, mounts)
+    K = train.index.K[0][list(rig.TRAILER_CAMS)] if K is None else K
+    return trailer_vo.TrailerYawCue(K, mounts[known], geoms[known], fit, dt=train.scenes[0].dt)
 
 
 def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:

@@ -32,7 +32,11 @@ import concurrent.futures
 import dataclasses
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from dcap_jax.baselines import hitch
 
 try:
     import cv2
@@ -296,18 +300,19 @@ def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, T_bod
     if cfg.method == "nonholonomic" and (travel is None or np.shape(travel) != (n,)):
         raise ValueError(f"camera_yaw_increments: method 'nonholonomic' needs travel ({n},) m between frames, got "
                          f"{None if travel is None else np.shape(travel)}")
-    R_body_cam = T_body_cam[:3, :3]
     feats = [keypoints(im, cfg) for im in images]
-    out = np.full(n, np.nan)
-    for i in range(n):
-        if cfg.method == "planar":
-            out[i] = planar_yaw(feats[i], feats[i + 1], K, R_body_cam, cfg)[0]
-        elif cfg.method == "nonholonomic":
-            out[i] = nonholonomic_yaw(feats[i], feats[i + 1], K, T_body_cam, float(travel[i]), cfg)[0]
-        else:
-            rv, _ = relative_rotation(feats[i], feats[i + 1], K, cfg)
-            out[i] = (R_body_cam @ rv)[2]
-    return out
+    return np.array([_body_yaw(feats[i], feats[i + 1], K, T_body_cam, cfg, None if travel is None else float(travel[i]))
+                     for i in range(n)], np.float64).reshape(n)
+
+
+def _body_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, cfg: VOConfig, travel: float | None) -> float:
+    """The body's yaw from view a to view b by ``cfg.method`` (NaN: the views did not match)."""
+    if cfg.method == "planar":
+        return planar_yaw(feats_a, feats_b, K, T_body_cam[:3, :3], cfg)[0]
+    if cfg.method == "nonholonomic":
+        return nonholonomic_yaw(feats_a, feats_b, K, T_body_cam, travel, cfg)[0]
+    rv, _ = relative_rotation(feats_a, feats_b, K, cfg)
+    return float((T_body_cam[:3, :3] @ rv)[2])
 
 
 def trailer_yaw_increments(per_camera: np.ndarray) -> np.ndarray:
@@ -351,3 +356,128 @@ def scene_camera_increments(image_paths: np.ndarray, K: np.ndarray, T_body_cam: 
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(C, os.cpu_count() or 1)) as pool:
         return np.stack(list(pool.map(one, range(C))))
+
+
+# ------------------------------------------------------------------------------------------------
+# What the training clips fit, and the cue online
+
+
+@dataclasses.dataclass(frozen=True)
+class TrailerVOFit:
+    """What :func:`dcap_jax.baselines.runner.fit_trailer_vo` fits on the training clips for the
+    start fit: the start prior (``shrink`` times the steady state, with the spread of the true
+    starts around it) and the spread of the measured yaw increments around those the hitch model
+    gives from the true start."""
+
+    shrink: float
+    prior_std: float  # rad
+    meas_std: float  # rad per frame: one robust spread for every increment (the fused filter's)
+    # The per-frame spread :func:`increment_std` gives the start fit: sqrt(floor^2 + (gain x the
+    # three cameras' range)^2); gain 0 keeps meas_std for every frame.
+    spread_floor: float = 0.0  # rad per frame
+    spread_gain: float = 0.0
+
+
+def camera_range(per_camera: np.ndarray) -> np.ndarray:
+    """``(T - 1,)``: the range (max - min) of the cameras' increments ``(C, T - 1)`` at each step, 0
+    where fewer than two measured."""
+    per_camera = np.asarray(per_camera, np.float64)
+    two = np.isfinite(per_camera).sum(0) >= 2
+    # Steps with fewer than two cameras are zeroed first: no all-NaN column reaches nanmax.
+    p = np.where(two, per_camera, 0.0)
+    return np.where(two, np.nanmax(p, 0) - np.nanmin(p, 0), 0.0)
+
+
+def increment_std(per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
+    """``(T - 1,)`` rad: the std the start fit gives each measured increment. Where the three cameras
+    disagree the median is less sure (on the training clips the RMS error grows from 0.66 mrad
+    where they agree within 1.5 mrad to 3.2 mrad where they differ by over 6)."""
+    if fit.spread_gain <= 0.0:
+        return np.full(np.shape(per_camera)[-1], fit.meas_std)
+    return np.sqrt(fit.spread_floor**2 + (fit.spread_gain * camera_range(per_camera)) ** 2)
+
+
+
+_start_fit_init = jax.jit(lambda mean, std: hitch.start_fit_init(mean, std))
+_start_fit_step = jax.jit(hitch.start_fit_step, static_argnames=("dt", "huber"))
+_axle_step = jax.jit(hitch.hitch_kinematics_step, static_argnames="dt")
+
+
+class TrailerYawCue:
+    """The trailer cameras' articulation online: each frame the trailer's camera images and the
+    tractor's odometry in, the articulation out. The streaming form of
+    :func:`dcap_jax.baselines.runner.trailer_vo_articulation` (the row "Hitch kinematics +
+    trailer-camera yaw"), step for step the same computation: the trailer axle's travel from the
+    GNSS-free kinematics (:func:`dcap_jax.baselines.runner.trailer_axle_travel`), each camera's yaw
+    from the previous frame (:func:`camera_yaw_increments`), their median and its std
+    (:func:`increment_std`), and one step of the start fit (:func:`hitch.start_fit_step`).
+
+    ``K (C, 3, 3)`` and ``T_trailer_cam (C, 4, 4)``: the trailer cameras' intrinsics and mounts
+    (:func:`dcap_jax.baselines.runner.trailer_camera_mounts`); ``geometry`` the truck's
+    :class:`~dcap_jax.baselines.hitch.HitchGeometry`; ``fit`` the training clips'
+    :class:`TrailerVOFit`; ``dt`` the frame interval (s). Build one from an export with
+    :func:`dcap_jax.baselines.runner.trailer_yaw_cue`. OpenCV runs the cameras in threads.
+    """
+
+    def __init__(self, K, T_trailer_cam, geometry: hitch.HitchGeometry, fit: TrailerVOFit,
+                 cfg: VOConfig = VOConfig(), dt: float = 0.1):
+        cfg.validate()
+        self.K = np.asarray(K, np.float64)
+        self.T_trailer_cam = np.asarray(T_trailer_cam, np.float64)
+        C = self.K.shape[0] if self.K.ndim == 3 else -1
+        if self.K.shape != (C, 3, 3) or self.T_trailer_cam.shape != (C, 4, 4):
+            raise ValueError(f"TrailerYawCue: K (C, 3, 3) and T_trailer_cam (C, 4, 4) must agree, got {self.K.shape} "
+                             f"and {self.T_trailer_cam.shape}")
+        self.geometry, self.fit, self.cfg, self.dt = geometry, fit, cfg, float(dt)
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=min(C, os.cpu_count() or 1))
+        self.reset()
+
+    @property
+    def num_cams(self) -> int:
+        return self.K.shape[0]
+
+    def reset(self) -> None:
+        """Forget the clip (a new sequence, or the trailer was re-hitched)."""
+        self._prev = None
+        self.start: float | None = None  # rad, the start the fit holds after the last step
+        self.increments = np.full(self.num_cams, np.nan)  # rad, each camera's yaw over the last step
+
+    def step(self, images, speed: float, yaw_rate: float) -> float:
+        """``images``: the trailer cameras' grayscale ``(H, W)`` uint8 frames in ``K``'s order (None
+        for a camera that gave none); ``speed`` (m/s) and ``yaw_rate`` (rad/s) the tractor's wheel
+        odometry and gyro at this frame -> the articulation (rad)."""
+        if len(images) != self.num_cams:
+            raise ValueError(f"TrailerYawCue.step: {len(images)} images for {self.num_cams} trailer cameras")
+        if not (np.isfinite(speed) and np.isfinite(yaw_rate)):
+            raise ValueError(f"TrailerYawCue.step: speed and yaw_rate must be finite, got {speed!r} and {yaw_rate!r}")
+        v, w = jnp.float32(speed), jnp.float32(yaw_rate)
+        feats = list(self._pool.map(lambda im: None if im is None else keypoints(im, self.cfg), images))
+        g = self.geometry
+        if self._prev is None:
+            axle = hitch.steady_state_start(v, w, g, jnp.float32(self.fit.shrink))
+            state, beta = _start_fit_init(hitch.steady_state_start(v, w, g, self.fit.shrink),
+                                          jnp.float32(self.fit.prior_std))
+            self.increments = np.full(self.num_cams, np.nan)
+            self.start = float(beta)  # frame 0: each candidate is still its own start
+        else:
+            p = self._prev
+            axle = _axle_step(p["axle"], p["v"], p["w"], v, w, g, dt=self.dt)
+            travel = self._travel(p["axle"], p["v"], p["w"], axle, v, w)
+            self.increments = np.array(list(self._pool.map(
+                lambda c: np.nan if feats[c] is None or p["feats"][c] is None else
+                _body_yaw(p["feats"][c], feats[c], self.K[c], self.T_trailer_cam[c], self.cfg, travel),
+                range(self.num_cams))), np.float64)
+            per_camera = self.increments[:, None]
+            dyaw = jnp.float32(trailer_yaw_increments(per_camera)[0])
+            std = jnp.float32(increment_std(per_camera, self.fit)[0])
+            odometry = jnp.stack([p["v"], p["w"], v, w])
+            state, beta, start = _start_fit_step(p["state"], odometry, dyaw, std, g, dt=self.dt)
+            self.start = float(start)
+        self._prev = {"feats": feats, "v": v, "w": w, "axle": axle, "state": state}
+        return float(beta)
+
+    def _travel(self, axle0, v0, w0, axle1, v1, w1) -> float:
+        """The trailer axle's travel over the step, trapezoidal (as ``runner.trailer_axle_travel``)."""
+        s0 = float(hitch.trailer_axle_speed(axle0, v0, w0, self.geometry))
+        s1 = float(hitch.trailer_axle_speed(axle1, v1, w1, self.geometry))
+        return 0.5 * (s0 + s1) * self.dt

@@ -574,8 +574,50 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     bad = configs.TrainConfig(data=configs.DataConfig(kinematic_start="gnss"))
     with pytest.raises(ValueError, match="data.kinematic_start"):
         bad.validate()
-    # The streaming calibrator carries its prior from zero: it refuses such a run by name.
+    # The streaming calibrator needs the trailer cameras' cue for such a run, and refuses one for
+    # a run whose prior starts at zero.
     cfg = configs.TrainConfig(data=configs.DataConfig(kinematic_start="trailer_vo"))
     monkeypatch.setattr("dcap_jax.checkpoint.load_params", lambda run_dir, step: (None, None, cfg, None))
-    with pytest.raises(ValueError, match="kinematic_start='trailer_vo'.*experiments.eval"):
+    with pytest.raises(ValueError, match="kinematic_start='trailer_vo'.*trailer_yaw_cue"):
         calibrator.load_calibrator("runs/some_run")
+    cfg = configs.TrainConfig()
+    with pytest.raises(ValueError, match="kinematic_start='zero'.*no trailer_cue"):
+        calibrator.load_calibrator("runs/some_run", trailer_cue=object())
+
+
+def test_trailer_yaw_cue_streams_the_batch_articulation(export_root, tmp_path, monkeypatch):
+    """The online cue, frame by frame from the images and odometry, gives exactly the articulation
+    that the batch path (cached increments, then the start fit) gives the training data. The
+    two-view step is replaced by a stand-in that reads both images and the travel, since the
+    synthetic export's noise images match nothing."""
+    from dcap_jax.baselines import trailer_vo
+    from dcap_jax.stt4at import rig
+
+    def keypoints(image, cfg):
+        return np.array([[image.mean()]]), None
+
+    def body_yaw(fa, fb, K, T_body_cam, cfg, travel):
+        d = float(fb[0][0, 0] - fa[0][0, 0])
+        return np.nan if abs(d) < 0.05 else 1e-3 * d + 0.01 * travel + 1e-4 * T_body_cam[1, 3]
+
+    monkeypatch.setattr(trailer_vo, "keypoints", keypoints)
+    monkeypatch.setattr(trailer_vo, "_body_yaw", body_yaw)
+    root, _ = export_root
+    cache = str(tmp_path / "vo")
+    batch = runner.trailer_vo_articulation(root, cache)
+    val = runner.load_split(root, "val")
+    s = val.scenes[0]
+    cams = list(rig.TRAILER_CAMS)
+    cue = runner.trailer_yaw_cue(root, s.trailer_type, cache, K=val.index.K[s.rows[0]][cams])
+    paths = val.index.image_paths[s.rows][:, cams]
+    online = [cue.step([trailer_vo.read_gray(p) for p in paths[t]], s.speed[t], s.yaw_rate[t])
+              for t in range(len(s.rows))]
+    np.testing.assert_array_equal(online, batch[s.name])
+    # Not the prior alone: without images (no increments) the cue keeps the prior's start.
+    cue.reset()
+    blind = [cue.step([None] * 3, s.speed[t], s.yaw_rate[t]) for t in range(len(s.rows))]
+    assert np.isnan(cue.increments).all() and abs(blind[-1] - online[-1]) > 1e-3
+    with pytest.raises(ValueError, match="2 images for 3 trailer cameras"):
+        cue.step([None, None], 5.0, 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        cue.step([None] * 3, float("nan"), 0.0)

@@ -1,5 +1,7 @@
 """The hitch-constrained pose head, the kinematic prior and the calibrator that carries it."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -182,11 +184,44 @@ def test_calibrator_carries_the_prior_like_the_batch(hitch_model):
     # The batch contract of the loader: motions of padded slots and of a clip's first frame are zero.
     ego_win = jnp.where((valid & jnp.roll(valid, 1, axis=1).at[:, 0].set(False))[..., None], ego_seq[idx], 0.0)
     arms = jnp.broadcast_to(hitch.lever_arms(geom), (6, 2, 4, 4))
-    batched = jax.jit(DCAP(cfg).apply)(params, seq_images[idx], ego_win, valid, arms=arms, kin=kin_seq)["pose_enc"]
+    apply = jax.jit(DCAP(cfg).apply)
+    batched = apply(params, seq_images[idx], ego_win, valid, arms=arms, kin=kin_seq)["pose_enc"]
     calib = DynamicCalibrator(cfg, params, geom)
     for t in range(6):
         calib.step(np.asarray(seq_images[t]), np.asarray(ego_seq[t]))
         np.testing.assert_allclose(calib.last_pose_enc, batched[t], atol=5e-5)
     with pytest.raises(ValueError, match="HitchGeometry"):
         DynamicCalibrator(cfg, params)
+
+    # With the trailer cameras' cue the network sees the cue's articulation and the sensitivity of
+    # the prior from zero, as the loader gives a data.kinematic_start="trailer_vo" run.
+    class Cue:  # stands in for trailer_vo.TrailerYawCue: the calibrator's side of its contract
+        def __init__(self):
+            self.seen, self.resets = [], 0
+
+        def reset(self):
+            self.seen, self.resets = [], self.resets + 1
+
+        def step(self, images, speed, yaw_rate):
+            self.seen.append((len(images), speed, yaw_rate))
+            return 0.05 * len(self.seen)
+
+    cue_beta = 0.05 * np.arange(1, 7)
+    batched_cue = apply(params, seq_images[idx], ego_win, valid, arms=arms,
+                        kin=kin_seq.at[:, 0].set(cue_beta))["pose_enc"]
+    assert float(jnp.abs(batched_cue - batched).max()) > 1e-3  # the prior's articulation matters
+    cue = Cue()
+    calib = DynamicCalibrator(cfg, params, geom, trailer_cue=cue)
+    gray = [np.zeros((8, 8), np.uint8)] * 3
+    for t in range(6):
+        calib.step(np.asarray(seq_images[t]), np.asarray(ego_seq[t]), trailer_images_t=gray, odometry_t=(5.0, 0.1 * t))
+        np.testing.assert_allclose(calib.last_pose_enc, batched_cue[t], atol=5e-5)
+    assert cue.seen[-1] == (3, 5.0, pytest.approx(0.5))
+    calib.reset()
+    assert cue.resets == 2 and cue.seen == []  # a new stream restarts the cue's start fit too
+    with pytest.raises(ValueError, match="trailer_images_t"):
+        calib.step(np.asarray(seq_images[0]), np.asarray(ego_seq[0]))
+    no_prior = dataclasses.replace(cfg, kinematic_prior=False)
+    with pytest.raises(ValueError, match="kinematic_prior=False"):
+        DynamicCalibrator(no_prior, params, geom, trailer_cue=cue)
 

@@ -1,5 +1,6 @@
 """The trailer cameras' yaw (two-view geometry) and the start articulation it implies."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -176,6 +177,23 @@ def test_start_from_trailer_yaw_finds_the_start_online():
     later = dyaw.at[12:].set(-0.05)
     est2, _ = hitch.start_from_trailer_yaw(v, w, later, GEOM, 0.0, 0.3, 0.002)
     np.testing.assert_array_equal(est2[:13], est[:13])
+
+
+def test_start_fit_steps_are_the_batch_fit():
+    """The streaming cue's steps (init, then one per frame) give the batch fit's numbers exactly."""
+    v, w, dyaw, _ = _clip(0.3)
+    dyaw = dyaw.at[4].set(jnp.nan)
+    std = jnp.linspace(0.001, 0.003, dyaw.shape[0])
+    est, start = hitch.start_from_trailer_yaw(v, w, dyaw, GEOM, 0.05, 0.3, std)
+    state, beta = hitch.start_fit_init(0.05, 0.3)
+    online, starts = [beta], [beta]
+    step = jax.jit(hitch.start_fit_step)
+    for t in range(1, v.shape[0]):
+        state, beta, s = step(state, jnp.stack([v[t - 1], w[t - 1], v[t], w[t]]), dyaw[t - 1], std[t - 1], GEOM)
+        online.append(beta)
+        starts.append(s)
+    np.testing.assert_array_equal(jnp.stack(online), est)
+    np.testing.assert_array_equal(jnp.stack(starts), start)
 
 
 def test_start_from_trailer_yaw_holds_the_prior_without_measurements():
