@@ -34,6 +34,7 @@ import logging
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from dcap_jax import metrics
 from dcap_jax.baselines import hitch, kalman, static, trailer_vo
@@ -619,6 +620,8 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
             if str(z["config"]) == key:
                 have = {k: z[k] for k in z.files if k != "config"}
     out = {}
+    todo = [s.name for s in split.scenes if s.name not in have]
+    bar = tqdm(total=len(todo), desc=f"trailer-camera yaw, {split.name}", unit="scene", disable=not todo)
     for s in split.scenes:
         if s.name in have:
             out[s.name] = have[s.name]
@@ -631,6 +634,8 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
         travel = trailer_axle_travel(s, start_shrink) if cfg.method == "nonholonomic" else None
         out[s.name] = trailer_vo.scene_camera_increments(split.index.image_paths[s.rows][:, cams],
                                                          split.index.K[s.rows[0]][cams], T_mount, cfg, travel=travel)
+        bar.update()
+    bar.close()
     if cache and set(out) - set(have):
         os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
         tmp = f"{cache}.tmp.npz"

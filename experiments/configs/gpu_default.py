@@ -21,9 +21,9 @@ pose_gpu_default; timings in docs/benchmarks.md).
 
 import dataclasses
 
-from experiments.configs import default
+from experiments.configs import zero_start
 
 
 def get_config():
-    cfg = default.get_config()
+    cfg = zero_start.get_config()
     return dataclasses.replace(cfg, name="gpu_default", model_preset="base", num_epochs=12, log_every=50)

@@ -20,10 +20,10 @@ frames: 3.534 / 0.129, 2.571 / 0.042, 0.376 / 0.042).
 
 import dataclasses
 
-from experiments.configs import default
+from experiments.configs import zero_start
 
 
 def get_config():
-    cfg = default.get_config()
+    cfg = zero_start.get_config()
     return dataclasses.replace(cfg, name="held_out_40ft",
                                data=dataclasses.replace(cfg.data, trailer_types=("53ft", "48ft")))

@@ -20,11 +20,11 @@ training 1,728 steps and evaluating 11.5 min; then
 
 import dataclasses
 
-from experiments.configs import default
+from experiments.configs import zero_start
 
 
 def get_config():
-    cfg = default.get_config()
+    cfg = zero_start.get_config()
     return dataclasses.replace(
         cfg, name="mirror", model={**cfg.model, "num_cams": 8},
         data=dataclasses.replace(cfg.data, root="data/default_mirror", generate_args=("--rig", "mirror")))

@@ -11,9 +11,9 @@ machine, back to back).
 
 import dataclasses
 
-from experiments.configs import default
+from experiments.configs import zero_start
 
 
 def get_config():
-    cfg = default.get_config()
+    cfg = zero_start.get_config()
     return dataclasses.replace(cfg, name="res_224", model={**cfg.model, "image_size": (128, 224)})

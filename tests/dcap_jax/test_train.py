@@ -258,7 +258,7 @@ def test_grain_eval_source_keeps_every_frame(export_root):
 
 
 @pytest.mark.parametrize(
-    "name", ["default", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full",
+    "name", ["default", "zero_start", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full",
              "mirror", "held_out_40ft", "res_224", "gpu_default", "gpu_pretrained"]
 )
 def test_experiment_configs_load_and_describe_themselves(name):
@@ -275,6 +275,9 @@ def test_experiment_configs_load_and_describe_themselves(name):
         assert model_cfg.num_cams == 8 and cfg.data.generate_args == ("--rig", "mirror")
     if name == "held_out_40ft":
         assert cfg.data.trailer_types == ("53ft", "48ft")
+    # make train's default starts its prior from the trailer cameras; the configs whose rows were
+    # measured with the prior from zero keep it.
+    assert cfg.data.kinematic_start == ("trailer_vo" if name == "default" else "zero")
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
