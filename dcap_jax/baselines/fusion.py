@@ -31,11 +31,14 @@ lateral slip across the track (``pos_process``), the hitch model's own one-step 
 (``beta_process``), the pitch/roll, scale and gyro-bias walks.
 
 The start articulation is two hypotheses (a two-component Gaussian sum, both filters run side
-by side): the training prior (``beta_mean``, ``beta_std``), and the steady state of the first
-odometry sample's curvature (:func:`dcap_jax.baselines.hitch.steady_state_articulation`;
-``beta_ss_share`` of training clips start near it, spread ``beta_ss_std``). Each is weighed by
-how well it explains the reports so far (the bounded likelihood of :func:`gated_update`); the
-output is the moment-matched mixture.
+by side): the training prior (``beta_mean`` plus ``beta_ss_gain`` times the steady state below:
+a clip caught turning in has its trailer part of the way there; ``beta_std``), and the steady
+state of the first odometry sample's curvature (:func:`dcap_jax.baselines.hitch.steady_state_articulation`;
+``beta_ss_share`` of training clips start near it, spread ``beta_ss_std``), held only where that
+steady state is at most ``beta_ss_max`` (a gentle curve: a clip that starts in a sharp turn has
+caught the trailer swinging into it, :func:`steady_state_bound`). Each is weighed by how well it
+explains the reports so far (the bounded likelihood of :func:`gated_update`); the output is the
+moment-matched mixture.
 A clip's first frame otherwise knows the tractor's yaw, and so the articulation, only from one
 GNSS heading. With no report at all the weights stay at the prior shares.
 
@@ -141,10 +144,19 @@ class FusionNoise:
     # bounded tail let a confidently wrong start hypothesis outscore the right one on frame 1.
     gate_trailer_yaw: float = 25.0
     tail_trailer_yaw: float = 1.0
+    # gated_update's robust (Huber) update of the increment, in sigma; inf: the plain update. Huber
+    # 3 tied the plain update on val with the start hypotheses below (0.085 m GNSS out) and lost on
+    # the training split (0.127 against 0.124 m), so it stays off (experiments.fusion_vo_gate).
+    huber_trailer_yaw: float = float("inf")
     # Articulation prior from the first odometry sample (fuse): share of clips that start at the
-    # hitch model's steady-state articulation for their curvature, and their spread about it (rad).
+    # hitch model's steady-state articulation for their curvature, and their spread about it (rad);
+    # the largest |steady state| at which any does (tune_from_split: 0.11 rad on data/default, where
+    # no clip in a sharper turn starts at it); the share of the steady state by which the training
+    # prior's mean moves (the clips that do not start at it: 0.36 on data/default).
     beta_ss_share: float = 0.0
     beta_ss_std: float = 0.02
+    beta_ss_max: float = float("inf")
+    beta_ss_gain: float = 0.0
     # dCAP's correlated error (module docstring), per component in pose_residual's order:
     # share of its predicted variance that is correlated, and the time constant (s).
     dcap_corr: tuple = (0.0,) * 6
@@ -287,7 +299,8 @@ def initial_state(noise: FusionNoise, dtype=jnp.float32,
 
 
 def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.Array, gate: jax.Array,
-                 iterations: int = ITERATIONS, with_loglik: bool = False, tail: jax.Array | float = 0.0):
+                 iterations: int = ITERATIONS, with_loglik: bool = False, tail: jax.Array | float = 0.0,
+                 huber: jax.Array | float = jnp.inf):
     """One iterated-EKF update with a Mahalanobis gate. ``-> (x, P, accepted (), nis ())``, and with
     ``with_loglik`` a fifth ``loglik ()``: ``-(c(nis) + log det S) / 2`` where the source reported,
     else 0, with ``c(nis) = min(nis, gate)`` for ``tail = 0`` (a bounded likelihood: a gated-out
@@ -307,7 +320,18 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
     planted multipath jump stays an outlier at any linearization. ``nis`` is NaN when not valid.
     The covariance update is Joseph's form at the last linearization, as in
     :func:`kalman.extended_kalman_filter`.
+
+    ``huber`` (Mahalanobis distance; ``inf``: off) makes the update robust inside the gate: a
+    report whose distance ``m = sqrt(nis)`` exceeds it is weighed as if its noise were
+    ``R + (m / huber - 1) S``, so the state moves as far as for an innovation of ``huber`` sigma
+    along the same direction and ``P`` shrinks by ``huber / m`` of the full update (Huber's
+    M-estimate, each Gauss-Newton iteration reweighted at its iterate: IRLS). A report a few sigma
+    off, one that a gate would still take, then cannot drag the state and shrink ``P`` as if it
+    were exact. The likelihood follows the same loss: ``c(nis)`` is quadratic up to ``huber^2`` and
+    linear in ``m`` beyond it (up to the gate; beyond the gate ``tail`` as above).
     """
+    eye_k = jnp.eye(jax.eval_shape(residual, x).shape[0], dtype=x.dtype)
+
     def relinearize(_, carry):
         xi = carry[0]
         y = residual(xi)
@@ -315,33 +339,42 @@ def gated_update(x: jax.Array, P: jax.Array, residual, R: jax.Array, valid: jax.
         y_lin = jnp.where(jnp.isfinite(y), y, 0.0) - H @ (x - xi)
         S = H @ P @ H.T + R
         S = 0.5 * (S + S.T)
-        K = jnp.linalg.solve(S, H @ P).T
-        return x + K @ y_lin, y_lin, H, S, K
+        m = jnp.sqrt(jnp.maximum(y_lin @ jnp.linalg.solve(S, y_lin), 0.0))
+        # 1 / weight - 1 >= 0; exactly 0 (R untouched) within huber, and for huber = inf.
+        extra = jnp.where(m > huber, m / jnp.minimum(huber, m) - 1.0, 0.0)
+        R_eff = R + extra * S
+        K = jnp.linalg.solve((1.0 + extra) * S, H @ P).T
+        return x + K @ y_lin, y_lin, H, S, K, R_eff
 
     # A loop, not unrolled: the scene's scan holds one copy of each source's update (the unrolled
     # iterations tripled the program and its compile time).
-    k, n = jax.eval_shape(residual, x).shape[0], x.shape[0]
-    zeros = (jnp.zeros((k,), x.dtype), jnp.zeros((k, n), x.dtype), jnp.eye(k, dtype=x.dtype),
-             jnp.zeros((n, k), x.dtype))
-    xi, y_lin, H, S, K = jax.lax.fori_loop(0, iterations, relinearize, (x,) + zeros)
+    k, n = eye_k.shape[0], x.shape[0]
+    zeros = (jnp.zeros((k,), x.dtype), jnp.zeros((k, n), x.dtype), eye_k, jnp.zeros((n, k), x.dtype), eye_k)
+    xi, y_lin, H, S, K, R_eff = jax.lax.fori_loop(0, iterations, relinearize, (x,) + zeros)
     nis = y_lin @ jnp.linalg.solve(S, y_lin)
     ok = valid & jnp.isfinite(nis) & (nis <= gate)
     IKH = jnp.eye(x.shape[0], dtype=x.dtype) - K @ H
-    P_new = IKH @ P @ IKH.T + K @ R @ K.T
+    P_new = IKH @ P @ IKH.T + K @ R_eff @ K.T
     out = (jnp.where(ok, xi, x), jnp.where(ok, P_new, P), ok, jnp.where(valid, nis, jnp.nan))
     if not with_loglik:
         return out
     d = jnp.where(jnp.isfinite(nis), nis, gate)
-    # Written so that gate = inf gives the plain Gaussian likelihood (no inf * 0).
-    beyond = jnp.where(d > gate, 2.0 * jnp.sqrt(jnp.where(d > gate, gate, 0.0))
-                       * (jnp.sqrt(d) - jnp.sqrt(jnp.where(d > gate, gate, 0.0))), 0.0)
-    ll = -0.5 * (jnp.minimum(d, gate) + tail * beyond + jnp.linalg.slogdet(S)[1])
+    # Written so that gate = inf and huber = inf give the plain Gaussian likelihood (no inf * 0):
+    # quadratic up to q, linear in the distance from q to the gate, then tail times linear.
+    q = jnp.minimum(huber**2, gate)
+
+    def linear(a, b):  # 2 sqrt(a) (sqrt(d) - sqrt(a)) beyond a, up to b
+        a_ = jnp.where(d > a, a, 0.0)
+        return jnp.where(d > a, 2.0 * jnp.sqrt(a_) * (jnp.sqrt(jnp.minimum(d, b)) - jnp.sqrt(a_)), 0.0)
+
+    beyond = jnp.where(d > gate, 2.0 * jnp.sqrt(q) * (jnp.sqrt(d) - jnp.sqrt(jnp.where(d > gate, gate, 0.0))), 0.0)
+    ll = -0.5 * (jnp.minimum(d, q) + linear(q, gate) + tail * beyond + jnp.linalg.slogdet(S)[1])
     return out + (jnp.where(valid, ll, 0.0),)
 
 
 def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: jax.Array, zs, valids, gates,
               hold_Q: jax.Array | None = None, u_valid: jax.Array | None = None, Q_fn=None,
-              with_loglik: bool = False, tails=None):
+              with_loglik: bool = False, tails=None, hubers=None):
     """Gated EKF over T steps with several measurement sources, updated in order each step.
 
     ``f(x, u) -> x'``; ``residuals``: a tuple of ``r_i(x, z_i) -> y_i (k_i,)``; ``Q (n, n)`` or
@@ -354,9 +387,11 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
     compare with filterpy).
     Returns ``(xs (T, n), Ps (T, n, n), accepted (T, S), nis (T, S))``, and with ``with_loglik`` a
     fifth ``loglik (T,)``: each step's summed :func:`gated_update` log-likelihoods, per source with
-    its ``tails`` entry (default 0: bounded at the gate).
+    its ``tails`` entry (default 0: bounded at the gate). ``hubers``: per source
+    :func:`gated_update`'s ``huber`` (default ``inf``: the plain update).
     """
     tails = (0.0,) * len(residuals) if tails is None else tuple(tails)
+    hubers = (jnp.inf,) * len(residuals) if hubers is None else tuple(hubers)
     T = us.shape[0]
     Qs = jnp.broadcast_to(Q, (T,) + Q.shape[-2:])
     Rs = tuple(jnp.broadcast_to(R, (T,) + R.shape[-2:]) for R in Rs)
@@ -372,9 +407,9 @@ def gated_ekf(f, residuals, x0: jax.Array, P0: jax.Array, Q: jax.Array, Rs, us: 
         x = jnp.where(uv, f(x, u), x)
         P = jnp.where(uv, Fk @ P @ Fk.T + Qk, P + hold_Q)
         acc, nis, ll = [], [], jnp.zeros((), x.dtype)
-        for r, z, R, v, g, tl in zip(residuals, zk, Rk, vk, gates, tails):
+        for r, z, R, v, g, tl, hb in zip(residuals, zk, Rk, vk, gates, tails, hubers):
             x, P, a, d, *lk = gated_update(x, P, lambda s, z=z, r=r: r(s, z), R, v, g, with_loglik=with_loglik,
-                                           tail=tl)
+                                           tail=tl, huber=hb)
             acc.append(a)
             nis.append(d)
             ll = ll + sum(lk)
@@ -500,10 +535,13 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     us = jnp.concatenate([jnp.where(odo_ok[:, None], odo, 0.0), factor, q_err], -1)
     n = x0.shape[0]
     # Two hypotheses on the start articulation (a Gaussian sum, weighted by how well each explains
-    # the reports so far): the training prior, and the steady state of the first odometry sample.
+    # the reports so far): the training prior moved a share of the way to the steady state of the
+    # first odometry sample, and (on a gentle curve only) that steady state.
     beta_ss = hitch.steady_state_articulation(odo[0, 2], odo[0, 3], geom).astype(dtype)
-    ok_ss = odo_ok[0] & jnp.isfinite(beta_ss) & (noise.beta_ss_share > 0)
-    x0s = jnp.stack([x0, x0.at[BETA].set(jnp.where(ok_ss, beta_ss, x0[BETA]))])
+    ok_ss = odo_ok[0] & (jnp.abs(beta_ss) <= noise.beta_ss_max) & (noise.beta_ss_share > 0)
+    has_ss = odo_ok[0] & jnp.isfinite(beta_ss)
+    x0_prior = x0.at[BETA].add(jnp.where(has_ss, noise.beta_ss_gain * beta_ss, 0.0))
+    x0s = jnp.stack([x0_prior, x0.at[BETA].set(jnp.where(ok_ss, beta_ss, x0[BETA]))])
     P0s = jnp.stack([P0, P0.at[BETA, BETA].set(jnp.asarray(noise.beta_ss_std, dtype) ** 2)])
     share = jnp.where(ok_ss, jnp.clip(noise.beta_ss_share, 0.0, 1.0 - 1e-6), 0.0)
     log_prior = jnp.log(jnp.stack([1.0 - share, share]).astype(dtype))
@@ -518,7 +556,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
             (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap, noise.gate_trailer_yaw),
             hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
             Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt), with_loglik=True,
-            tails=(0.0, 0.0, 0.0, noise.tail_trailer_yaw),
+            tails=(0.0, 0.0, 0.0, noise.tail_trailer_yaw), hubers=(jnp.inf,) * 3 + (noise.huber_trailer_yaw,),
         )
 
     xs2, Ps2, acc2, nis2, ll2 = jax.vmap(run)(x0s, P0s)
@@ -609,7 +647,7 @@ def dcap_covariance_weight(ok: jax.Array, config: CameraHealthConfig = CameraHea
 # Tuning on training scenes, and running on an exported scene
 
 
-def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
+def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: bool = True) -> FusionNoise:
     """:class:`FusionNoise` measured on a split's scenes (pass the TRAINING split only).
 
     ``train``: :class:`dcap_jax.baselines.runner.Split`. Per quantity, against the ground truth
@@ -617,16 +655,20 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
     spread, wheel-speed noise and scale spread, the one-step error of the hitch model
     (``beta_process``: articulation predicted over one frame from the true speed and yaw rate minus
     the truth), the tractor's one-step lateral slip across its track, the articulation and hitch
-    pitch/roll priors (pitch/roll: median), the share of clips that start at the steady-state
-    articulation of their first odometry sample and the spread about it
-    (mean, spread) and the pitch/roll step. Gates stay the chi-square quantiles. Each std is
-    floored at ``floor``'s value / 4 (default :class:`FusionNoise`) so a noise-free export does not
-    make a filter that trusts a source absolutely.
+    pitch/roll priors (pitch/roll: median), the start hypotheses (``start_by_curve``: the largest
+    steady-state articulation of the first odometry sample at which clips start at it,
+    :func:`steady_state_bound`, the share of the clips within it that do and their spread about
+    it, and the share of the steady state the other clips start at, least squares about the
+    articulation prior's mean, :func:`hitch.fit_start_shrink`; else, as until 2026-12-24, one
+    share over all clips and no shift of the prior) and the pitch/roll step. Gates stay the
+    chi-square quantiles. Each std is floored at ``floor``'s value / 4 (default
+    :class:`FusionNoise`) so a noise-free export does not make a filter that trusts a source
+    absolutely.
     """
     floor = floor or FusionNoise()
     idx = train.index
     acc: dict[str, list] = {k: [] for k in ("pos", "head", "gyro", "bias", "speed", "scale", "beta", "xy",
-                                            "pr", "dpr", "art", "ss")}
+                                            "pr", "dpr", "art", "ss", "ss_at")}
 
     def f64(a):
         return np.asarray(a, np.float64)
@@ -673,6 +715,7 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         acc["art"].append(beta)
         ss = hitch.steady_state_articulation(jnp.asarray(v[0]), jnp.asarray(s.yaw_rate[0]), g)
         acc["ss"].append(beta[0] - float(ss))
+        acc["ss_at"].append(float(ss))
     cat = {k: np.concatenate([np.atleast_1d(np.asarray(x, np.float64)) for x in v]) if v else np.zeros(1)
            for k, v in acc.items()}
 
@@ -687,8 +730,16 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
     # reversing, do not): their share and spread (the rest fall back to the wide prior).
     ss = cat["ss"]
     near = np.isfinite(ss) & (np.abs(ss) < 0.03)
+    size = np.abs(cat["ss_at"])
+    ss_max = steady_state_bound(size, near) if start_by_curve else float("inf")
+    # Unbounded, every clip counts (one without a steady state too: it starts at none).
+    within = size <= ss_max if start_by_curve else np.ones(len(ss), bool)
+    beta_mean = float(np.mean(cat["art"]))
+    at_ss = near & within
+    gain = (hitch.fit_start_shrink(cat["ss_at"][~at_ss], cat["ss_at"][~at_ss] + ss[~at_ss] - beta_mean)
+            if start_by_curve else 0.0)
     return floor.replace(
-        beta_ss_share=float(np.sum(near) / max(len(train.scenes), 1)),
+        beta_ss_max=ss_max, beta_ss_share=float(np.sum(at_ss) / max(np.sum(within), 1)), beta_ss_gain=gain,
         beta_ss_std=at_least(rms(ss[near]) if near.any() else floor.beta_ss_std, "beta_ss_std"),
         gnss_pos=at_least(float(np.std(cat["pos"])), "gnss_pos"),
         gnss_heading=at_least(float(np.std(cat["head"])), "gnss_heading"),
@@ -698,13 +749,42 @@ def tune_from_split(train, floor: FusionNoise | None = None) -> FusionNoise:
         scale_std=at_least(rms(cat["scale"]), "scale_std"),
         beta_process=at_least(rms(cat["beta"]), "beta_process"),
         pos_process=at_least(rms(cat["xy"]), "pos_process"),
-        beta_mean=float(np.mean(cat["art"])), beta_std=at_least(float(np.std(cat["art"])), "beta_std"),
+        beta_mean=beta_mean, beta_std=at_least(float(np.std(cat["art"])), "beta_std"),
         # Medians: GNSS cannot see pitch/roll, so without dCAP the estimate is this prior; most scenes
         # are flat (hitch pitch 0) and a few sloped ones drag the mean off all of them.
         pitch_mean=float(np.median(pr[:, 1])), roll_mean=float(np.median(pr[:, 0])),
         pitch_roll_std=at_least(float(np.max(np.std(pr, axis=0))), "pitch_roll_std"),
         pitch_roll_walk=at_least(rms(cat["dpr"]), "pitch_roll_walk"),
     )
+
+
+def steady_state_bound(size: np.ndarray, near: np.ndarray) -> float:
+    """The size of steady-state articulation ``|beta_ss|`` (rad) up to which clips start at it.
+
+    ``size (N,)``: each training clip's ``|beta_ss|`` of its first odometry sample (NaN: none);
+    ``near (N,)`` bool: the clip starts within 30 mrad of it. On data/default's training split 38
+    of the 40 clips whose steady state is under 0.07 rad (straight road, long curves) start at it
+    and none of the 8 over 0.15 (junction turns, roundabouts, U-turns: the clip catches the
+    trailer swinging in), so one share over all clips overrates a sharp turn's steady state and
+    underrates a gentle one's. The bound is the threshold that classifies the most clips right
+    (``near`` iff ``size <= bound``), at the middle of the gap between the sizes on either side of
+    it (ties: the larger); ``inf`` where the best is to keep every clip, 0 to keep none.
+    ``-> float``.
+    """
+    size, near = np.asarray(size, np.float64), np.asarray(near, bool)
+    ok = np.isfinite(size)
+    size, near = size[ok], near[ok]
+    order = np.argsort(size)
+    size, near = size[order], near[order]
+    # Keeping the first i clips (i = 0..N) is right for the near ones kept and the far ones beyond.
+    kept_near = np.concatenate([[0], np.cumsum(near)])
+    far_beyond = np.sum(~near) - np.concatenate([[0], np.cumsum(~near)])
+    right = kept_near + far_beyond
+    best = int(np.argmax(right[::-1]))  # the largest cut among the best: ties keep the hypothesis
+    i = len(size) - best
+    if i == len(size):
+        return float("inf")
+    return float(0.5 * (size[i - 1] + size[i])) if i else 0.0
 
 
 def fit_gauss_markov(u: np.ndarray, dt: float, max_lag: int = 10) -> tuple[np.ndarray, np.ndarray]:

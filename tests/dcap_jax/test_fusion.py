@@ -457,3 +457,89 @@ def test_gated_update_likelihood_beyond_the_gate():
     assert ll(jnp.inf, 1.0) == pytest.approx(-(12.5 + log_s) / 2, rel=1e-5)
     # Inside the gate the tail changes nothing.
     assert ll(25.0, 1.0) == pytest.approx(ll(25.0, 0.0)) == pytest.approx(-(12.5 + log_s) / 2, rel=1e-5)
+
+
+def _steady_turn(v: float, w: float, beta0: float, T: int = 60):
+    """A truck on a constant curve (speed ``v``, yaw rate ``w``), its trailer starting at ``beta0``:
+    ``(geometry, speed, yaw_rate, true articulation, true trailer yaw increments)``, the exact ODE in
+    20 sub-steps, the odometry exact; 60 frames, as :func:`_scene` (one compiled program)."""
+    geom = _geometry()
+    M, L2 = float(geom.hitch_offset), float(geom.trailer_wheelbase)
+    yaw, beta = np.zeros(T), np.zeros(T)
+    x = np.array([0.0, beta0])
+    for k in range(T):
+        yaw[k], beta[k] = x
+        for _ in range(20):
+            x = x + DT / 20 * np.array([w, w - (v * np.sin(x[1]) - M * w * np.cos(x[1])) / L2])
+    return (geom, jnp.full(T, v, jnp.float32), jnp.full(T, w, jnp.float32), beta,
+            np.concatenate([[np.nan], np.diff(yaw - beta)]))
+
+
+def test_steady_state_start_held_only_on_gentle_curves():
+    """A clip that starts in a sharp turn (steady state 1.15 rad) with the trailer still swinging in
+    (0.6 rad), GNSS out, increments weak (8 mrad noise, 16 mrad std): with the steady-state
+    hypothesis on every clip (share 0.8, 5 mrad) its small spread outscores the vague prior on such
+    weak evidence and the filter stays on the steady state; bounded to gentle curves the
+    hypothesis is dropped, the prior moves a share of the way to the steady state, and the
+    increments pull the articulation to the truth. On a gentle curve the hypothesis is kept."""
+    every = fusion.FusionNoise(beta_std=0.2, beta_ss_share=0.8, beta_ss_std=0.005)
+    gentle = every.replace(beta_ss_max=0.11, beta_ss_gain=0.36)
+    geom, speed, yaw_rate, beta, inc = _steady_turn(4.0, 0.3, 0.6)
+    ss = float(hitch.steady_state_articulation(speed[0], yaw_rate[0], geom))
+    assert ss > 1.0
+    T = speed.shape[0]
+    meas = jnp.asarray(inc + 0.008 * np.random.default_rng(0).standard_normal(T), jnp.float32)
+    std = jnp.full(T, 0.016, jnp.float32)
+    old, new = (_fuse(speed, yaw_rate, geom, nz, trailer_yaw=meas, trailer_yaw_std=std) for nz in (every, gentle))
+    # Frame 0 has no report: the mixture of the hypotheses (each one step along the hitch model) at
+    # their prior shares; bounded, the shifted prior alone (a one-hypothesis filter starting there).
+    def beta_0(mean):
+        return float(_fuse(speed, yaw_rate, geom, fusion.FusionNoise(beta_mean=mean)).x[0, fusion.BETA])
+
+    assert float(old.x[0, fusion.BETA]) == pytest.approx(0.8 * ss + 0.2 * beta_0(0.0), rel=1e-4)
+    assert float(new.x[0, fusion.BETA]) == pytest.approx(beta_0(0.36 * ss), rel=1e-4)
+    settled = slice(10, None)
+    err_old = np.abs(np.asarray(old.x[settled, fusion.BETA]) - beta[settled]).mean()
+    err_new = np.abs(np.asarray(new.x[settled, fusion.BETA]) - beta[settled]).mean()
+    assert err_old > 0.12 and err_new < 0.5 * err_old, (err_old, err_new)
+    # A gentle curve (steady state under the bound): both hypotheses, shares 0.8 / 0.2.
+    geom, speed, yaw_rate, _, _ = _steady_turn(8.0, 0.04, 0.0)
+    ss = float(hitch.steady_state_articulation(speed[0], yaw_rate[0], geom))
+    assert 0.02 < ss < 0.11
+    out = _fuse(speed, yaw_rate, geom, gentle)
+    assert float(out.x[0, fusion.BETA]) == pytest.approx(0.8 * ss + 0.2 * beta_0(0.36 * ss), rel=1e-4)
+
+
+def test_steady_state_bound_separates_gentle_from_sharp_starts():
+    size = np.array([0.0, 0.0, 0.01, 0.05, 0.06, 0.2, 0.5, np.nan])
+    near = np.array([True, False, True, True, True, False, False, False])
+    # The middle of the gap between the largest near start and the smallest far one beyond it;
+    # a far clip on a straight road (its trailer swinging from a lane change) does not move it.
+    assert fusion.steady_state_bound(size, near) == pytest.approx(0.13)
+    assert fusion.steady_state_bound(size[:5], near[:5]) == np.inf
+    assert fusion.steady_state_bound(size[5:7], near[5:7]) == 0.0
+    # Ties keep the hypothesis on more clips: one near and one far clip at 0.3 and 0.4.
+    assert fusion.steady_state_bound(np.array([0.1, 0.3, 0.4]), np.array([True, False, True])) == np.inf
+
+
+def test_gated_update_huber_weighs_a_report_beyond_it_as_one_at_huber_sigma():
+    """nis 12.5 (distance 3.54) inside the gate: the Huber update moves the state as far as an
+    innovation of 3 sigma would, shrinks P by 3 / 3.54 of the full update, and its likelihood is
+    Huber's; within the threshold it is the plain update."""
+    x, P, R = jnp.zeros(2), jnp.eye(2), jnp.eye(1)
+
+    def res(s):
+        return jnp.array([5.0]) - s[:1]  # S = 2, nis = 12.5
+
+    plain = fusion.gated_update(x, P, res, R, True, 25.0, with_loglik=True)
+    robust = fusion.gated_update(x, P, res, R, True, 25.0, with_loglik=True, huber=3.0)
+    m = 5.0 / np.sqrt(2.0)
+    assert float(plain[0][0]) == pytest.approx(2.5, rel=1e-5)
+    assert float(robust[0][0]) == pytest.approx(3.0 * np.sqrt(2.0) / 2.0, rel=1e-5)
+    assert float(robust[1][0, 0]) == pytest.approx(1.0 - 0.5 * 3.0 / m, rel=1e-5)
+    assert float(robust[1][1, 1]) == 1.0 and bool(robust[2]) and float(robust[3]) == pytest.approx(12.5, rel=1e-5)
+    c = 9.0 + 2.0 * 3.0 * (m - 3.0)
+    assert float(robust[4]) == pytest.approx(-(c + np.log(2.0)) / 2, rel=1e-5)
+    wide = fusion.gated_update(x, P, res, R, True, 25.0, with_loglik=True, huber=4.0)
+    for a, b in zip(wide, plain):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
