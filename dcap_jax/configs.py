@@ -60,8 +60,8 @@ class DataConfig:
     # and static calibration: a trailer type held out of training.
     trailer_types: tuple[str, ...] = ()
     # Where the kinematic prior starts each clip: "zero" (what a vision-only calibrator knows) or
-    # "trailer_vo" (the trailer cameras' yaw, online: runner.trailer_vo_articulation; batch
-    # sources only, the streaming calibrator refuses it).
+    # "trailer_vo" (the trailer cameras' yaw, online: runner.trailer_vo_articulation; the streaming
+    # calibrator computes it with a trailer_vo.TrailerYawCue).
     kinematic_start: str = "zero"
 
 
