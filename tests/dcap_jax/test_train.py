@@ -258,8 +258,8 @@ def test_grain_eval_source_keeps_every_frame(export_root):
 
 
 @pytest.mark.parametrize(
-    "name", ["default", "zero_start", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta", "gpu_full",
-             "mirror", "held_out_40ft", "res_224", "gpu_default", "gpu_pretrained"]
+    "name", ["default", "zero_start", "paper", "ablation_none", "ablation_cca", "ablation_cta", "ablation_cca_cta",
+             "gpu_full", "mirror", "held_out_40ft", "res_224", "gpu_default", "gpu_pretrained", "gpu_trailer_vo"]
 )
 def test_experiment_configs_load_and_describe_themselves(name):
     from experiments import configs
@@ -277,7 +277,7 @@ def test_experiment_configs_load_and_describe_themselves(name):
         assert cfg.data.trailer_types == ("53ft", "48ft")
     # make train's default starts its prior from the trailer cameras; the configs whose rows were
     # measured with the prior from zero keep it.
-    assert cfg.data.kinematic_start == ("trailer_vo" if name == "default" else "zero")
+    assert cfg.data.kinematic_start == ("trailer_vo" if name in ("default", "gpu_trailer_vo") else "zero")
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
