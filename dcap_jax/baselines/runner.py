@@ -613,7 +613,9 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
     from dcap_jax.stt4at import rig
 
     cfg = cfg or trailer_vo.VOConfig()
-    key = repr(cfg) + (f", travel start_shrink={start_shrink!r}" if cfg.method == "nonholonomic" else "")
+    # The share to 6 decimals: its last digits differ between XLA backends (the steady states it is
+    # fitted on come from jax), and a GPU process must find a cache a CPU process wrote.
+    key = repr(cfg) + (f", travel start_shrink={start_shrink:.6f}" if cfg.method == "nonholonomic" else "")
     have: dict[str, np.ndarray] = {}
     if cache and os.path.isfile(cache):
         with np.load(cache, allow_pickle=False) as z:
@@ -730,10 +732,13 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[st
     (:func:`measure_trailer_vo`)."""
     from dcap_jax import data
 
-    train = load_split(root, "train")
-    others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
-    increments, fit = measure_trailer_vo(train, others, cache)
-    return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
+    # Per clip a scan of a few dozen tiny steps over 3,001 candidate starts: on a GPU backend its
+    # launches and per-length compiles took 260-360 s a call (one H200, 2026-12-24), on the CPU 18 s.
+    with jax.default_device(jax.devices("cpu")[0]):
+        train = load_split(root, "train")
+        others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
+        increments, fit = measure_trailer_vo(train, others, cache)
+        return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
 
 
 def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE, K: np.ndarray | None = None
