@@ -12,7 +12,8 @@ dCAP alone, the fused estimator with dCAP's poses (odometry + GNSS + dCAP), and 
 GNSS units ignored over the whole clip (odometry + dCAP); dCAP's covariance is scaled by the
 camera-health weight (:func:`fusion.dcap_covariance_weight`, on its white part) and by
 ``--dcap-inflation``; ``--dcap-error-fit`` (dCAP's predictions on the training split) adds its
-correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_error`).
+correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_error`);
+``--dcap-skip N`` keeps dCAP's first N frames of each clip out of the filter (:func:`skip_clip_start`).
 
 With ``--trailer-vo`` (the increments' cache folder, :func:`runner.measure_trailer_vo`) the trailer
 cameras' yaw increments (:mod:`dcap_jax.baselines.trailer_vo`) are fused as a measurement
@@ -196,15 +197,27 @@ def by_maneuver(pred: dict, gt: np.ndarray, maneuver: np.ndarray, rows) -> dict[
     return {str(g): {k: float(e[maneuver == g].mean()) for k, e in err.items()} for g in np.unique(maneuver)}
 
 
+def skip_clip_start(T: np.ndarray, skip: int) -> np.ndarray:
+    """One clip's dCAP poses ``(T, 4, 4)`` as the filter takes them: NaN (no report) on the first
+    ``skip`` frames. At a clip's first frame dCAP's kinematic prior holds only the start guess (the
+    trailer cameras have measured no increment yet), the guess the filter's own start hypotheses
+    already carry, and the scale head does not know how wrong it can be there (``--dcap-skip``)."""
+    out = np.array(T, np.float64)
+    out[:max(int(skip), 0)] = np.nan
+    return out
+
+
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
              cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0,
-             vo: tuple | None = None) -> tuple[dict, dict, dict]:
+             vo: tuple | None = None, dcap_skip: int = 0) -> tuple[dict, dict, dict]:
     """``({row: (N, 4, 4)}, {row: (N,) valid}, fused diagnostics)`` over the split's scenes.
 
     ``dcap``: ``(T (N, 4, 4), cov (N, 6, 6))`` from :func:`load_dcap` adds the dCAP rows; its
     covariance is scaled by :func:`fusion.dcap_covariance_weight` of ``cam_ok (N, 6)`` and by
     ``dcap_inflation`` (dCAP's errors are correlated from frame to frame, which the filter's
-    white-noise model does not know: a factor chosen on the val split, see ``--dcap-inflation``).
+    white-noise model does not know: a factor chosen on the val split, see ``--dcap-inflation``);
+    the filter skips dCAP's first ``dcap_skip`` frames of each clip (:func:`skip_clip_start`; the
+    "dCAP alone" row keeps them).
     ``vo``: ``(increments {scene: (3, T - 1)}, runner.TrailerVOFit)`` of
     :func:`runner.measure_trailer_vo` adds the trailer-camera rows (``noise.trailer_yaw`` is the
     std the filter gives each increment).
@@ -228,7 +241,8 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             weight = (np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None
                       else np.ones(len(s.rows)))
             pred[DCAP].append(dcap[0][sl])
-            with_dcap = dict(inputs, noise=noise, dcap_pose=jnp.asarray(dcap[0][sl], jnp.float32),
+            with_dcap = dict(inputs, noise=noise,
+                             dcap_pose=jnp.asarray(skip_clip_start(dcap[0][sl], dcap_skip), jnp.float32),
                              dcap_cov=jnp.asarray(dcap[1][sl] * dcap_inflation, jnp.float32),
                              dcap_weight=jnp.asarray(weight, jnp.float32), dt=s.dt)
             full = fusion.fuse_jit(**with_dcap)
@@ -376,6 +390,9 @@ def main(argv: list[str] | None = None) -> int:
                         "scenarios that leave the images alone; adds the dCAP rows")
     p.add_argument("--dcap-inflation", type=float, default=1.0,
                    help="factor on dCAP's covariance in the filter (choose it on the val split)")
+    p.add_argument("--dcap-skip", type=int, default=0,
+                   help="the filter ignores dCAP's first N frames of each clip (skip_clip_start; choose it on "
+                        "the val split); the dCAP alone row keeps them")
     p.add_argument("--dcap-error-fit", default=None,
                    help="dCAP predictions on the clean TRAINING split (save_dcap): fit dCAP's correlated error "
                         "(fusion.tune_dcap_error) and carry it as a state; default: dCAP's error is white")
@@ -425,7 +442,8 @@ def main(argv: list[str] | None = None) -> int:
             noise_run = noise.replace(trailer_yaw=vo[1].meas_std)
         else:
             noise_run = noise
-        pred, valid, diag = run_rows(sp, T_static, noise_run, dcap, cam_ok, args.dcap_inflation, vo)
+        pred, valid, diag = run_rows(sp, T_static, noise_run, dcap, cam_ok, args.dcap_inflation, vo,
+                                     args.dcap_skip)
         gt = sp.T_front_rear
         summ = score(pred, valid, gt)
         entry = {"rows": {k: {m: v[m] for m in ("dT", "dx", "dy", "dz", "rra_rad", "n") if m in v}

@@ -543,3 +543,26 @@ def test_gated_update_huber_weighs_a_report_beyond_it_as_one_at_huber_sigma():
     wide = fusion.gated_update(x, P, res, R, True, 25.0, with_loglik=True, huber=4.0)
     for a, b in zip(wide, plain):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+
+
+def test_a_confident_wrong_first_dcap_frame_locks_the_filter_out_unless_skipped():
+    # What dCAP with the trailer cameras' prior does at a clip's first frame (val, 2026-12-24): its
+    # prior holds only the start guess there, 6 predicted sigma off, and a filter that takes it
+    # locks onto it and gates out the right frames that follow.
+    from experiments.fusion_table import skip_clip_start
+
+    geom, truth, speed, yaw_rate, _, _ = _scene(seed=2)
+    T = speed.shape[0]
+    rng = np.random.default_rng(2)
+    beta = truth["beta"] + 0.003 * rng.standard_normal(T)
+    beta[0] += 0.4
+    T_meas = np.asarray(hitch.front_rear_from_articulation(jnp.asarray(beta, jnp.float32), geom), np.float64)
+    var = jnp.broadcast_to(jnp.asarray([0.03**2] * 3 + [0.003**2] * 3, jnp.float32), (T, 6))
+    taken = _fuse(speed, yaw_rate, geom, dcap_pose=jnp.asarray(T_meas, jnp.float32), dcap_cov=var)
+    skipped = _fuse(speed, yaw_rate, geom, dcap_pose=jnp.asarray(skip_clip_start(T_meas, 1), jnp.float32),
+                    dcap_cov=var)
+    assert np.isnan(skip_clip_start(T_meas, 1)[0]).all() and np.array_equal(skip_clip_start(T_meas, 1)[1:], T_meas[1:])
+    assert bool(jnp.all(taken.rejected[1:10, 2])) and not bool(jnp.any(skipped.rejected[:, 2]))
+    e_taken = _dT(taken.T_front_rear, truth["T_front_rear"])[1:10].mean()
+    e_skipped = _dT(skipped.T_front_rear, truth["T_front_rear"])[1:10].mean()
+    assert e_skipped < 0.1 < e_taken, (e_skipped, e_taken)
