@@ -20,7 +20,8 @@ call's 560 s limit stopped it at step 592, and a second call resumed from the st
 and trained the remaining 2,880 steps in 268 s (per-epoch validation included). Each of those
 processes spent about 260 s before its first step (session 9's gpu_pretrained: about 30 s), most
 likely building the sources' trailer-camera articulation on the GPU backend (the same function
-under JAX_PLATFORMS=cpu: 18 s), so the final evaluations did not run within the limit. The
+under JAX_PLATFORMS=cpu: 18 s; since 441a4cd it runs on the CPU backend in any process, and the
+increments' cache is read across backends), so the final evaluations did not run within the limit. The
 validation at the last step (the same frames, predictions and metric as experiments.eval's val
 row) printed
 
