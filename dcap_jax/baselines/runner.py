@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 
 import jax
 import jax.numpy as jnp
@@ -481,8 +482,6 @@ def run_baselines(split: Split, T_static: dict[str, np.ndarray] | np.ndarray,
 
 def save_normalized_poses(path: str, T_world_cam: np.ndarray, scene: np.ndarray, frame_index: np.ndarray) -> None:
     """Write the normalized-pose file format (see the module docstring); temp file then rename."""
-    import os
-
     T_world_cam = np.asarray(T_world_cam, np.float64)
     _check_normalized(T_world_cam, np.asarray(scene), np.asarray(frame_index), path)
     tmp = f"{path}.tmp.npz"
@@ -608,8 +607,6 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
     same ``cfg``, are read back, the others measured, and the file rewritten with all of them
     (temporary file, then rename).
     """
-    import os
-
     from dcap_jax.stt4at import rig
 
     cfg = cfg or trailer_vo.VOConfig()
@@ -709,8 +706,6 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
     method than the default's), and the :class:`TrailerVOFit` of ``train``: what
     :func:`trailer_vo_baseline` needs. ``others`` may come from other exports than ``train`` (a
     faulted copy's val split, its mounts measured on the clean training split)."""
-    import os
-
     mounts = trailer_camera_mounts(train.root, "train")
     shrink = fit_start_shrink(train)
     increments: dict[str, np.ndarray] = {}
@@ -729,16 +724,38 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
 def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[str, np.ndarray]:
     """``{scene: (T,)}``: the online articulation of :func:`trailer_vo_baseline` for every scene of
     the export at ``root`` (train, val and test), fitted on its training split
-    (:func:`measure_trailer_vo`)."""
-    from dcap_jax import data
+    (:func:`measure_trailer_vo`). Kept per process while neither the export's splits nor a cache
+    file of it changes: ``make train`` builds four sources of one export (train, val and the two
+    evaluations), about 15 s of fitting each on 2 cores."""
+    key = (os.path.abspath(root), os.path.abspath(cache))
+    held = _ARTICULATIONS.get(key)
+    if held is None or held[0] != _articulation_stamp(root, cache):
+        from dcap_jax import data
 
-    # Per clip a scan of a few dozen tiny steps over 3,001 candidate starts: on a GPU backend its
-    # launches and per-length compiles took 260-360 s a call (one H200, 2026-12-24), on the CPU 18 s.
-    with jax.default_device(jax.devices("cpu")[0]):
-        train = load_split(root, "train")
-        others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
-        increments, fit = measure_trailer_vo(train, others, cache)
-        return {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
+        # Per clip a scan of a few dozen tiny steps over 3,001 candidate starts: on a GPU backend its
+        # launches and per-length compiles took 260-360 s a call (one H200, 2026-12-24), on the CPU 18 s.
+        with jax.default_device(jax.devices("cpu")[0]):
+            train = load_split(root, "train")
+            others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
+            increments, fit = measure_trailer_vo(train, others, cache)
+            beta = {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
+        held = _ARTICULATIONS[key] = (_articulation_stamp(root, cache), beta)
+    return {name: b.copy() for name, b in held[1].items()}
+
+
+_ARTICULATIONS: dict[tuple[str, str], tuple[tuple, dict[str, np.ndarray]]] = {}
+
+
+def _articulation_stamp(root: str, cache: str) -> tuple:
+    """What :func:`trailer_vo_articulation` reads that may change: the export's splits file and its
+    increments' cache files (name, size, modification time)."""
+    from dcap_jax.stt4at import reader
+
+    stem = os.path.basename(os.path.abspath(root)) + "_"
+    files = [os.path.join(root, reader.find_version(root), "splits.json")]
+    if os.path.isdir(cache):
+        files += sorted(os.path.join(cache, f) for f in os.listdir(cache) if f.startswith(stem))
+    return tuple((f, st.st_size, st.st_mtime_ns) for f in files for st in (os.stat(f),))
 
 
 def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE, K: np.ndarray | None = None

@@ -604,7 +604,19 @@ def test_trailer_yaw_cue_streams_the_batch_articulation(export_root, tmp_path, m
     monkeypatch.setattr(trailer_vo, "_body_yaw", body_yaw)
     root, _ = export_root
     cache = str(tmp_path / "vo")
+    measured = []
+    measure = runner.measure_trailer_vo
+    monkeypatch.setattr(runner, "measure_trailer_vo", lambda *a, **k: measured.append(1) or measure(*a, **k))
     batch = runner.trailer_vo_articulation(root, cache)
+    # A second source of the same export reuses it, a copy each time; a rewritten cache file is read anew.
+    again = runner.trailer_vo_articulation(root, cache)
+    again[next(iter(again))][:] = 99.0
+    assert len(measured) == 1 and all(np.array_equal(runner.trailer_vo_articulation(root, cache)[n], b)
+                                      for n, b in batch.items())
+    first = sorted(os.listdir(cache))[0]
+    os.utime(os.path.join(cache, first), ns=(1, 1))
+    runner.trailer_vo_articulation(root, cache)
+    assert len(measured) == 2
     val = runner.load_split(root, "val")
     s = val.scenes[0]
     cams = list(rig.TRAILER_CAMS)
