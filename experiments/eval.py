@@ -22,13 +22,14 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from dcap_jax import checkpoint as ckpt
 from dcap_jax import data, metrics
 from dcap_jax import train as tr
-from dcap_jax.baselines import runner
+from dcap_jax.baselines import hitch, runner
 from dcap_jax.checkpoint import write_json_atomic
 from dcap_jax.models import dcap
 from dcap_jax.stt4at import geometry
@@ -46,6 +47,28 @@ def variant_name(model_cfg) -> str:
                                     (not model_cfg.use_images, "no images"),
                                     (model_cfg.cold_start == "prior", "cold start from the prior")) if on]
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
+
+
+def trailer_vo_poses(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray,
+                     train_split: str = "train", known_types: tuple[str, ...] = ()) -> np.ndarray:
+    """``(N, 4, 4)``: the row ``runner.KINEMATICS_VO`` (the trailer cameras' articulation,
+    :func:`runner.trailer_vo_articulation`, through the lever arms measured on ``train_split``, of
+    the nearest of ``known_types`` where given) on the frames ``(scene_index (N,), frame_index
+    (N,))`` of an export whose scenes are ``scene_names``: the articulation a
+    ``data.kinematic_start="trailer_vo"`` run's prior starts from, on the frames it predicted."""
+    beta = runner.trailer_vo_articulation(root)
+    geoms = runner.workshop_geometry(root, train_split)
+    if known_types:
+        geoms = {t: g for t, g in geoms.items() if t in known_types}
+    types = runner.scene_trailer_types(root)
+    names = [scene_names[int(i)] for i in scene_index]
+    b = np.array([beta[n][int(f)] for n, f in zip(names, frame_index)], np.float32)
+    of = np.array([runner.nearest_trailer_type(types[n], geoms) for n in names])
+    T = np.empty((len(names), 4, 4))
+    for t in np.unique(of):
+        sel = of == t
+        T[sel] = np.asarray(hitch.front_rear_from_articulation(jnp.asarray(b[sel]), geoms[str(t)]), np.float64)
+    return T
 
 
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
@@ -115,10 +138,13 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     scene_names = source.source.scene_names
     T_static_frames = np.stack([T_static[trailer_of[scene_names[int(i)]]] for i in pred["scene_index"]])
     names = np.asarray(source.source.maneuver_names)[pred["maneuver"]]
-    errors = {
-        "Static Calibration": metrics.pose_errors(T_static_frames, pred["T_gt"]),
-        variant_name(model_cfg): metrics.pose_errors(pred["T_pred"], pred["T_gt"]),
-    }
+    errors = {"Static Calibration": metrics.pose_errors(T_static_frames, pred["T_gt"])}
+    if cfg.data.kinematic_start == "trailer_vo":
+        # What the run's prior starts from, without the network: what dCAP adds is the difference.
+        T_cue = trailer_vo_poses(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"],
+                                 cfg.data.train_split, () if measured_geometry else known)
+        errors[runner.KINEMATICS_VO] = metrics.pose_errors(T_cue, pred["T_gt"])
+    errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])

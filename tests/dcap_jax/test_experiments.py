@@ -569,6 +569,15 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     np.testing.assert_allclose(vo["kin"][:, 0], index.scene_index + index.frame_index / 100.0, atol=1e-6)
     np.testing.assert_array_equal(vo["kin"][:, 1], zero["kin"][:, 1])  # the sensitivity is the ego motion's
     np.testing.assert_array_equal(vo["arms"], zero["arms"])
+    # experiments.eval's row of that articulation without the network: each frame's claimed value
+    # through the same lever arms, frames in any order.
+    from experiments import eval as evaluate
+
+    order = np.arange(len(index))[::-1]
+    T = evaluate.trailer_vo_poses(root, index.scene_names, index.scene_index[order], index.frame_index[order])
+    beta = (index.scene_index + index.frame_index / 100.0)[order]
+    geom = runner.workshop_geometry(root)["53ft"]
+    np.testing.assert_allclose(T, hitch.front_rear_from_articulation(jnp.asarray(beta, jnp.float32), geom), atol=1e-6)
     with pytest.raises(ValueError, match="kinematic_start"):
         truck_inputs.truck_inputs(root, index, kinematic_start="gnss")
     bad = configs.TrainConfig(data=configs.DataConfig(kinematic_start="gnss"))
