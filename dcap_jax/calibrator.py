@@ -81,8 +81,9 @@ def calibrator_step(
     """One streaming step. ``frame`` is ``(S, H, W, 3)`` images, or ``(S, C)`` tokens with
     ``cfg.token_input``; ``ego_motion (3,)``; ``camera_mask (S,)`` bool; ``truck`` the lever arms
     ``(2, 4, 4)`` and ``(M, L2)`` as ``(arms, ml)`` where the config needs them; ``cue_beta ()``
-    the trailer cameras' articulation, which replaces the prior's from zero in what the network
-    sees (the state keeps the prior from zero, whose sensitivity the network still reads).
+    the trailer cameras' articulation (NaN or None: none), which replaces the prior's from zero in
+    what the network sees (the state keeps the prior from zero, whose sensitivity the network still
+    reads).
     -> ``(state, pose_enc (I, 7))``."""
     model = DCAP(cfg)
     ego_motion = ego_motion.astype(jnp.float32)
@@ -94,7 +95,9 @@ def calibrator_step(
         stepped = hitch.kinematic_prior_step(state.kin, ego_motion, ml[0], ml[1])
         new_kin = jnp.where(state.started, stepped, jnp.array([0.0, 1.0], jnp.float32))
         arms = arms[None]
-        seen = new_kin if cue_beta is None else new_kin.at[0].set(jnp.asarray(cue_beta, jnp.float32))
+        # NaN: no cue (the calibrator passes one always, so both kinds of stream share one program).
+        cue = jnp.nan if cue_beta is None else jnp.asarray(cue_beta, jnp.float32)
+        seen = new_kin.at[0].set(jnp.where(jnp.isnan(cue), new_kin[0], cue))
         kin = seen[None] if cfg.kinematic_prior else None
     mask = camera_mask[None]
     if cfg.token_input:
@@ -187,7 +190,7 @@ class DynamicCalibrator:
                 raise ValueError(f"camera_mask must be ({cfg.num_cams},) bool, got {mask.shape} {mask.dtype}")
             if not mask.any():
                 raise ValueError("camera_mask marks every camera missing")
-        cue_beta = None
+        cue_beta = np.float32(np.nan)
         if self.trailer_cue is not None:
             if trailer_images_t is None or odometry_t is None or np.shape(odometry_t) != (2,):
                 raise ValueError("this calibrator's prior starts from its trailer cameras: step needs trailer_images_t "
