@@ -144,15 +144,12 @@ class DynamicCalibrator:
         if geometry is not None and needs_arms(model_cfg):
             self.truck = (hitch.lever_arms(geometry).astype(jnp.float32),
                           jnp.stack([geometry.hitch_offset, geometry.trailer_wheelbase]).astype(jnp.float32))
-        self.state = initial_state(model_cfg)
-        self.last_pose_enc: np.ndarray | None = None  # (I, 7) of the latest step, all iterations
-        if trailer_cue is not None:
-            trailer_cue.reset()  # a cue that saw another stream must not carry its start fit over
+        self.reset()  # a cue that saw another stream must not carry its start fit over
 
     def reset(self) -> None:
         """Forget the history (a new sequence, or a trailer was re-hitched)."""
         self.state = initial_state(self.cfg)
-        self.last_pose_enc = None
+        self.last_pose_enc: np.ndarray | None = None  # (I, 7) of the latest step, all iterations
         if self.trailer_cue is not None:
             self.trailer_cue.reset()
 

@@ -364,4 +364,5 @@ def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: 
         return s, (beta, start)
 
     _, (beta, start) = jax.lax.scan(step, state, (odometry, dyaw_trailer, meas_std))
-    return jnp.concatenate([beta0[None], beta]), jnp.concatenate([state.starts[jnp.argmin(state.prior)][None], start])
+    # Frame 0's start is the articulation the prior picks: every candidate is still at its start.
+    return jnp.concatenate([beta0[None], beta]), jnp.concatenate([beta0[None], start])

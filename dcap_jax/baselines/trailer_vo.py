@@ -397,7 +397,6 @@ def increment_std(per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
     return np.sqrt(fit.spread_floor**2 + (fit.spread_gain * camera_range(per_camera)) ** 2)
 
 
-
 _start_fit_init = jax.jit(lambda mean, std: hitch.start_fit_init(mean, std))
 _start_fit_step = jax.jit(hitch.start_fit_step, static_argnames=("dt", "huber"))
 _axle_step = jax.jit(hitch.hitch_kinematics_step, static_argnames="dt")
@@ -454,9 +453,9 @@ class TrailerYawCue:
         feats = list(self._pool.map(lambda im: None if im is None else keypoints(im, self.cfg), images))
         g = self.geometry
         if self._prev is None:
+            # The GNSS-free kinematics of the axle's travel and the start fit's prior share a start.
             axle = hitch.steady_state_start(v, w, g, jnp.float32(self.fit.shrink))
-            state, beta = _start_fit_init(hitch.steady_state_start(v, w, g, self.fit.shrink),
-                                          jnp.float32(self.fit.prior_std))
+            state, beta = _start_fit_init(axle, jnp.float32(self.fit.prior_std))
             self.increments = np.full(self.num_cams, np.nan)
             self.start = float(beta)  # frame 0: each candidate is still its own start
         else:
