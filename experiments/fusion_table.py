@@ -13,7 +13,9 @@ GNSS units ignored over the whole clip (odometry + dCAP); dCAP's covariance is s
 camera-health weight (:func:`fusion.dcap_covariance_weight`, on its white part) and by
 ``--dcap-inflation``; ``--dcap-error-fit`` (dCAP's predictions on the training split) adds its
 correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_error`);
-``--dcap-skip N`` keeps dCAP's first N frames of each clip out of the filter (:func:`skip_clip_start`).
+``--dcap-skip N`` keeps dCAP's first N frames of each clip out of the filter (:func:`skip_clip_start`);
+``--dcap-frame-fit`` (dCAP's predictions on the training split) grows dCAP's covariance by the
+frame's place in the clip (:func:`fusion.fit_dcap_frame_scale`, :func:`fusion.inflate_dcap_by_frame`).
 
 With ``--trailer-vo`` (the increments' cache folder, :func:`runner.measure_trailer_vo`) the trailer
 cameras' yaw increments (:mod:`dcap_jax.baselines.trailer_vo`) are fused as a measurement
@@ -22,7 +24,9 @@ disagreement, :func:`runner.increment_std`, fitted by :func:`runner.fit_trailer_
 training split) and four rows join: the learning-free ``runner.KINEMATICS_VO`` for comparison,
 the fused estimator from odometry + trailer cameras with both GNSS units ignored over the whole
 clip, the fused estimator from odometry + GNSS + trailer cameras, and with ``--dcap`` also the
-GNSS-out and all-sources rows with dCAP. The camera scenarios' increments are measured on the
+GNSS-out and all-sources rows with dCAP (there ``--vo-dcap-scale`` multiplies the increments' std,
+``inf`` drops them: dCAP's kinematic prior is built from the same increments, so the filter would
+count them twice; :func:`vo_with_dcap`). The camera scenarios' increments are measured on the
 faulted copy's images (their own cache files); the other scenarios leave the images alone (hard
 links of the clean files), so they reuse the clean split's. Increments from a camera that
 :func:`fusion.camera_health` flags at either frame of the pair are dropped before the median over
@@ -207,9 +211,23 @@ def skip_clip_start(T: np.ndarray, skip: int) -> np.ndarray:
     return out
 
 
+def vo_with_dcap(yaw_in: dict, scale: float) -> dict:
+    """The trailer-yaw inputs of :func:`fusion.fuse` for a filter that also takes dCAP: the increments'
+    std ``trailer_yaw_std`` times ``scale`` (1: unchanged), or none at all where ``scale`` is inf.
+    dCAP's kinematic prior is built from the same increments (``data.kinematic_start='trailer_vo'``),
+    so fusing both counts them twice; ``scale = sqrt(2)`` halves their weight, ``inf`` counts them
+    through dCAP only."""
+    if scale == 1.0:
+        return yaw_in
+    if not np.isfinite(scale):
+        return {k: jnp.full_like(v, jnp.nan) for k, v in yaw_in.items()}
+    return {**yaw_in, "trailer_yaw_std": yaw_in["trailer_yaw_std"] * scale}
+
+
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
              cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0,
-             vo: tuple | None = None, dcap_skip: int = 0) -> tuple[dict, dict, dict]:
+             vo: tuple | None = None, dcap_skip: int = 0, dcap_frame_scale: np.ndarray | None = None,
+             vo_dcap_scale: float = 1.0) -> tuple[dict, dict, dict]:
     """``({row: (N, 4, 4)}, {row: (N,) valid}, fused diagnostics)`` over the split's scenes.
 
     ``dcap``: ``(T (N, 4, 4), cov (N, 6, 6))`` from :func:`load_dcap` adds the dCAP rows; its
@@ -217,10 +235,12 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
     ``dcap_inflation`` (dCAP's errors are correlated from frame to frame, which the filter's
     white-noise model does not know: a factor chosen on the val split, see ``--dcap-inflation``);
     the filter skips dCAP's first ``dcap_skip`` frames of each clip (:func:`skip_clip_start`; the
-    "dCAP alone" row keeps them).
+    "dCAP alone" row keeps them); ``dcap_frame_scale (B, 6)`` (:func:`fusion.fit_dcap_frame_scale`)
+    first grows it by the frame's place in the clip (:func:`fusion.inflate_dcap_by_frame`).
     ``vo``: ``(increments {scene: (3, T - 1)}, runner.TrailerVOFit)`` of
     :func:`runner.measure_trailer_vo` adds the trailer-camera rows (``noise.trailer_yaw`` is the
-    std the filter gives each increment).
+    std the filter gives each increment); in the rows with dCAP too, their std is scaled by
+    ``vo_dcap_scale`` (:func:`vo_with_dcap`).
     """
     rows = ROWS + (DCAP_ROWS if dcap is not None else ())
     if vo is not None:
@@ -241,9 +261,12 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             weight = (np.asarray(fusion.dcap_covariance_weight(cam_ok[sl])) if cam_ok is not None
                       else np.ones(len(s.rows)))
             pred[DCAP].append(dcap[0][sl])
+            cov_s = dcap[1][sl]
+            if dcap_frame_scale is not None:
+                cov_s = fusion.inflate_dcap_by_frame(cov_s, sp.frame_index[sl], dcap_frame_scale)
             with_dcap = dict(inputs, noise=noise,
                              dcap_pose=jnp.asarray(skip_clip_start(dcap[0][sl], dcap_skip), jnp.float32),
-                             dcap_cov=jnp.asarray(dcap[1][sl] * dcap_inflation, jnp.float32),
+                             dcap_cov=jnp.asarray(cov_s * dcap_inflation, jnp.float32),
                              dcap_weight=jnp.asarray(weight, jnp.float32), dt=s.dt)
             full = fusion.fuse_jit(**with_dcap)
             pred[FUSED_ALL].append(np.asarray(full.T_front_rear, np.float64))
@@ -265,7 +288,7 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
             diag["rejected_vo_fused"].append(np.asarray(fused_vo.rejected[:, 3]))
             diag["reported_vo"].append(np.asarray(vo_out.used[:, 4] | vo_out.rejected[:, 3]))
             if dcap is not None:
-                with_both = {**with_dcap, **yaw_in}
+                with_both = {**with_dcap, **vo_with_dcap(yaw_in, vo_dcap_scale)}
                 pred[FUSED_ALL_VO].append(np.asarray(fusion.fuse_jit(**with_both).T_front_rear, np.float64))
                 pred[DCAP_VO_OUT].append(np.asarray(
                     fusion.fuse_jit(**{**with_both, "tractor": None, "trailer": None}).T_front_rear, np.float64))
@@ -396,6 +419,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dcap-error-fit", default=None,
                    help="dCAP predictions on the clean TRAINING split (save_dcap): fit dCAP's correlated error "
                         "(fusion.tune_dcap_error) and carry it as a state; default: dCAP's error is white")
+    p.add_argument("--dcap-frame-fit", default=None,
+                   help="dCAP predictions on the clean TRAINING split (save_dcap): grow dCAP's covariance by the "
+                        "frame's place in the clip (fusion.fit_dcap_frame_scale); default: no growth")
+    p.add_argument("--vo-dcap-scale", type=float, default=1.0,
+                   help="factor on the trailer cameras' increment std in the rows that also fuse dCAP (inf: drop "
+                        "them there; dCAP's prior is built from them); choose it on the val split")
+    p.add_argument("--huber-trailer-yaw", type=float, default=float("inf"),
+                   help="FusionNoise.huber_trailer_yaw: the increments' robust (Huber) update, in sigma; inf: off")
     p.add_argument("--trailer-vo", nargs="?", const=runner.TRAILER_VO_CACHE, default=None,
                    help="fuse the trailer cameras' yaw increments (cache folder of runner.measure_trailer_vo, "
                         f"default {runner.TRAILER_VO_CACHE}); adds the trailer-camera rows")
@@ -406,9 +437,18 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     t0 = time.time()
     train = runner.load_split(args.data, "train")
-    noise = fusion.tune_from_split(train)
+    noise = fusion.tune_from_split(train).replace(huber_trailer_yaw=args.huber_trailer_yaw)
+    frame_scale = None
+    if args.dcap_frame_fit:
+        T_tr, cov_tr = load_dcap(args.dcap_frame_fit, train)
+        frame_scale = fusion.fit_dcap_frame_scale(train, T_tr, cov_tr)
+        log.info("dCAP variance factors by frame in clip (bins from %s) from %s:\n%s", fusion.DCAP_FRAME_EDGES,
+                 args.dcap_frame_fit, np.round(frame_scale, 2))
     if args.dcap_error_fit:
-        noise = fusion.tune_dcap_error(train, *load_dcap(args.dcap_error_fit, train), noise)
+        T_tr, cov_tr = load_dcap(args.dcap_error_fit, train)
+        if frame_scale is not None:  # the correlated error normalized by the grown std the filter sees
+            cov_tr = fusion.inflate_dcap_by_frame(cov_tr, train.frame_index, frame_scale)
+        noise = fusion.tune_dcap_error(train, T_tr, cov_tr, noise)
         log.info("dCAP error model from %s: tau %s s, correlated share %s", args.dcap_error_fit,
                  np.round(noise.dcap_tau, 2), np.round(noise.dcap_corr, 2))
     T_static = runner.static_per_trailer_type(train)
@@ -443,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             noise_run = noise
         pred, valid, diag = run_rows(sp, T_static, noise_run, dcap, cam_ok, args.dcap_inflation, vo,
-                                     args.dcap_skip)
+                                     args.dcap_skip, frame_scale, args.vo_dcap_scale)
         gt = sp.T_front_rear
         summ = score(pred, valid, gt)
         entry = {"rows": {k: {m: v[m] for m in ("dT", "dx", "dy", "dz", "rra_rad", "n") if m in v}
@@ -475,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
             entry["detector"] = detector_table(sp, cam_ok, manifest)
         if dcap_file:
             entry["dcap_file"] = dcap_file
+        if frame_scale is not None:
+            entry["dcap_frame_scale"] = {"edges": list(fusion.DCAP_FRAME_EDGES), "factors": frame_scale.tolist()}
         results[scenario] = entry
         md += scenario_markdown(scenario, entry, summ, len(gt))
         # Every row's poses in experiments.pose_table's format: the detection table's --predictions.
@@ -514,6 +556,8 @@ def record_rows(args: argparse.Namespace, results: dict) -> None:
               for scen, v in ((scen, e["trailer_vo"]) for scen, e in results.items() if "trailer_vo" in e)]
     # The scenario list is part of the command only where it is not the default (all of them).
     skip = ("record", "table_id", "date") + (("scenarios",) if args.scenarios == ",".join(faults.SCENARIOS) else ())
+    skip += (("vo_dcap_scale",) if args.vo_dcap_scale == 1.0 else ()) + (
+        ("huber_trailer_yaw",) if args.huber_trailer_yaw == float("inf") else ())
     command = "python -m experiments.fusion_table " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in skip)
     sources = " and ".join(x for x, on in (("dCAP's predicted covariance", args.dcap),

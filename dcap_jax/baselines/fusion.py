@@ -838,6 +838,52 @@ def tune_dcap_error(train, T_dcap: np.ndarray, var_dcap: np.ndarray, noise: Fusi
     return noise.replace(dcap_corr=tuple(float(r) for r in rho), dcap_tau=tuple(float(t) for t in tau))
 
 
+DCAP_FRAME_EDGES = (0, 1, 2, 4, 8, 16)
+"""Bins of a frame's place in its clip (lower edges; the last bin runs to the clip's end) for
+:func:`fit_dcap_frame_scale`: the first frame alone (dCAP's prior holds only the start guess), then
+bins that double as the trailer cameras' increments accumulate."""
+
+
+def fit_dcap_frame_scale(train, T_dcap: np.ndarray, var_dcap: np.ndarray,
+                         edges: tuple[int, ...] = DCAP_FRAME_EDGES) -> np.ndarray:
+    """How much dCAP's predicted variance undercounts its error by the frame's place in the clip, fitted
+    on a split's dCAP predictions (pass the TRAINING split). ``-> (B, 6)`` variance factors, one row
+    per bin of ``edges`` (:data:`DCAP_FRAME_EDGES`), :func:`pose_residual`'s order.
+
+    Per bin and component: the mean squared normalized error ``(e / s)^2`` (``e`` the error
+    ``pose_residual(T_dcap, T_true)``, ``s`` the predicted std) over that of the last bin (the
+    settled frames), floored at 1. The curve's shape, not its level: the level of the settled frames
+    is left to the caller's global inflation (chosen on val; the training split is the network's own
+    data, where its errors are smallest). A bin without a prediction gets 1. ``train``:
+    :class:`~dcap_jax.baselines.runner.Split` (its ``frame_index`` is the frame's place in its clip);
+    ``T_dcap (N, 4, 4)``, ``var_dcap (N, 6)`` or ``(N, 6, 6)`` in split order (NaN = none).
+    """
+    var = np.asarray(var_dcap, np.float64)
+    var = np.diagonal(var, axis1=1, axis2=2) if var.ndim == 3 else var
+    e = np.asarray(jax.vmap(pose_residual)(jnp.asarray(np.nan_to_num(T_dcap), jnp.float32),
+                                           jnp.asarray(np.asarray(train.T_front_rear), jnp.float32)), np.float64)
+    ok = np.all(np.isfinite(np.asarray(T_dcap).reshape(len(e), -1)), -1) & np.all(np.isfinite(var), -1)
+    u2 = (e / np.sqrt(np.where(ok[:, None], var, 1.0))) ** 2
+    b = dcap_frame_bin(np.asarray(train.frame_index), edges)
+    ms = np.stack([u2[ok & (b == k)].mean(0) if np.any(ok & (b == k)) else np.full(6, np.nan)
+                   for k in range(len(edges))])
+    ref = ms[-1] if np.all(np.isfinite(ms[-1])) else np.nanmean(ms, 0)
+    return np.where(np.isfinite(ms), np.maximum(ms / ref, 1.0), 1.0)
+
+
+def dcap_frame_bin(frame_index: np.ndarray, edges: tuple[int, ...] = DCAP_FRAME_EDGES) -> np.ndarray:
+    """The bin of :func:`fit_dcap_frame_scale` of each frame's place in its clip ``(N,) -> (N,)``."""
+    return np.clip(np.searchsorted(np.asarray(edges), np.asarray(frame_index), side="right") - 1, 0, len(edges) - 1)
+
+
+def inflate_dcap_by_frame(cov: np.ndarray, frame_index: np.ndarray, factors: np.ndarray,
+                          edges: tuple[int, ...] = DCAP_FRAME_EDGES) -> np.ndarray:
+    """dCAP's covariance ``(N, 6, 6)`` with each component's variance multiplied by its bin's factor
+    (:func:`fit_dcap_frame_scale`; the correlations kept: ``C_ij sqrt(f_i f_j)``). ``-> (N, 6, 6)``."""
+    r = np.sqrt(np.asarray(factors, np.float64)[dcap_frame_bin(frame_index, edges)])  # (N, 6)
+    return np.asarray(cov, np.float64) * r[:, :, None] * r[:, None, :]
+
+
 def scene_inputs(scene) -> dict:
     """:func:`fuse` keyword inputs of a :class:`~dcap_jax.baselines.runner.SceneData` (float32).
 

@@ -566,3 +566,46 @@ def test_a_confident_wrong_first_dcap_frame_locks_the_filter_out_unless_skipped(
     e_taken = _dT(taken.T_front_rear, truth["T_front_rear"])[1:10].mean()
     e_skipped = _dT(skipped.T_front_rear, truth["T_front_rear"])[1:10].mean()
     assert e_skipped < 0.1 < e_taken, (e_skipped, e_taken)
+    # dCAP's covariance grown by the frame's place in the clip (fusion_table --dcap-frame-fit) keeps
+    # the first frame and does not lock out where its factor covers the error (100x the std there:
+    # 0.3 rad against 0.4 off; train's fit on data/default is 15-19x in tx and ry), the rest as predicted.
+    factors = np.ones((len(fusion.DCAP_FRAME_EDGES), 6))
+    factors[0] = 1e4
+    grown = fusion.inflate_dcap_by_frame(np.asarray(jax.vmap(jnp.diag)(var)), np.arange(T), factors)
+    inflated = _fuse(speed, yaw_rate, geom, dcap_pose=jnp.asarray(T_meas, jnp.float32),
+                     dcap_cov=jnp.asarray(grown, jnp.float32))
+    assert not bool(jnp.any(inflated.rejected[:, 2])) and bool(inflated.used[0, 3])
+    assert _dT(inflated.T_front_rear, truth["T_front_rear"])[1:10].mean() < 0.1
+
+
+def test_dcap_frame_scale_fits_the_clip_start_shape_on_training_predictions():
+    """Errors 5 predicted sigma at a clip's first frame, 2 sigma on frames 1-3 in tx only, 1 after:
+    variance factors 25 and 4 against the settled frames, 1 where dCAP is no worse there;
+    the growth multiplies each component's variance and keeps the correlations."""
+    import types
+
+    rng = np.random.default_rng(0)
+    S, T = 40, 24
+    frame = np.tile(np.arange(T), S)
+    sd = np.full((S * T, 6), 0.01)
+    k = np.where(frame == 0, 5.0, 1.0)[:, None] * np.ones(6)
+    k[(frame >= 1) & (frame < 4), 0] = 2.0
+    e = rng.choice([-1.0, 1.0], (S * T, 6)) * sd * k  # |e| / s = k exactly
+    T_gt = np.broadcast_to(np.eye(4), (S * T, 4, 4)).copy()
+    T_gt[:, :3, 3] = rng.normal(0, 1, (S * T, 3))
+    R = np.asarray(geo.quat_to_mat(geo.axis_angle_to_quat(jnp.asarray(e[:, 3:], jnp.float32))), np.float64)
+    T_d = T_gt.copy()
+    T_d[:, :3, :3] = R
+    T_d[:, :3, 3] += e[:, :3]
+    split = types.SimpleNamespace(T_front_rear=T_gt, frame_index=frame)
+    f = fusion.fit_dcap_frame_scale(split, T_d, sd**2)
+    assert f.shape == (len(fusion.DCAP_FRAME_EDGES), 6)
+    np.testing.assert_allclose(f[0], 25.0, rtol=1e-3)
+    np.testing.assert_allclose(f[1:3, 0], 4.0, rtol=1e-3)
+    np.testing.assert_allclose(f[1:3, 1:], 1.0, rtol=1e-3)
+    np.testing.assert_allclose(f[3:], 1.0, rtol=1e-3)
+    cov = np.broadcast_to(np.eye(6) * 1e-4 + 5e-5, (3, 6, 6))
+    out = fusion.inflate_dcap_by_frame(cov, np.array([0, 2, 23]), f)
+    np.testing.assert_allclose(np.diagonal(out[0]), np.diagonal(cov[0]) * f[0])
+    np.testing.assert_allclose(out[1, 0, 1], cov[1, 0, 1] * np.sqrt(f[2, 0] * f[2, 1]))
+    np.testing.assert_allclose(out[2], cov[2])

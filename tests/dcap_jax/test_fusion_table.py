@@ -25,6 +25,18 @@ def test_dcap_file_round_trip_in_split_order(tmp_path):
         fusion_table.save_dcap(path, T, var[:, :5], np.array(["a"] * 4), np.arange(4))
 
 
+def test_vo_with_dcap_scales_or_drops_the_increments_counted_through_dcap():
+    import jax.numpy as jnp
+
+    yaw_in = {"trailer_yaw": jnp.array([np.nan, 0.01, 0.02]), "trailer_yaw_std": jnp.array([np.nan, 1e-3, 2e-3])}
+    assert fusion_table.vo_with_dcap(yaw_in, 1.0) is yaw_in
+    half = fusion_table.vo_with_dcap(yaw_in, 2.0**0.5)
+    np.testing.assert_allclose(np.asarray(half["trailer_yaw_std"][1:]), np.array([1e-3, 2e-3]) * 2**0.5, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(half["trailer_yaw"]), np.asarray(yaw_in["trailer_yaw"]))
+    dropped = fusion_table.vo_with_dcap(yaw_in, float("inf"))
+    assert all(np.isnan(np.asarray(v)).all() for v in dropped.values())
+
+
 def test_trailer_yaw_input_shifts_by_a_frame_and_drops_failed_cameras():
     per_camera = np.array([[0.01, 0.02, 0.03], [0.011, 0.5, 0.031], [0.012, 0.022, np.nan]])  # (3, T - 1), T = 4
     out = fusion_table.trailer_yaw_input(per_camera)
@@ -62,3 +74,7 @@ def test_the_gate_sweep_refuses_the_test_split():
 
     with pytest.raises(SystemExit, match="run it on val"):
         fusion_vo_gate.main(["--split", "test"])
+    from experiments import fusion_dcap_sweep
+
+    with pytest.raises(SystemExit, match="chooses on val"):
+        fusion_dcap_sweep.main(["--split", "test", "--dcap", "x", "--train-dcap", "y"])
