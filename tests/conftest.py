@@ -17,9 +17,16 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("DCAP_JAX_CACHE", _CACH
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # XLA:CPU's legacy elemental emitters instead of its fusion emitters: the MJX rollout compiles in
 # 18 s instead of 28-35 s and runs 10x faster (0.07-0.10 s against 0.8-1.3 s, benchmarks.md).
-_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if _FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAG}".strip()
+# LLVM's optimization level 0 for the test processes (the library keeps XLA's default): nearly all
+# of the suite is compiling small programs once. Two empty-cache runs of the whole suite back to
+# back on the quiet 2-core CPU (2026-12-24): 381 s wall / 727 s CPU against 455 s / 871 s (on
+# 2026-12-16, before the legacy emitters above, the long rollouts had lost more than it saved).
+# Numerics change by float32 rounding only (two tests compare separate programs within a few
+# ulps). `DCAP_TEST_OPT_LEVEL=` (empty) keeps XLA's default.
+_OPT = os.environ.get("DCAP_TEST_OPT_LEVEL", "0")
+for _flag in ("--xla_cpu_use_fusion_emitters=false", f"--xla_backend_optimization_level={_OPT}" if _OPT else ""):
+    if _flag and _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax  # noqa: E402,F401
 from fast_compile import unroll_cpu_threefry  # noqa: E402

@@ -164,7 +164,7 @@ _TINY_RENDER = (
 )
 
 
-def _run(env_changes: dict[str, str | None]) -> subprocess.CompletedProcess:
+def _start(env_changes: dict[str, str | None]) -> subprocess.Popen:
     env = dict(os.environ)
     for k, v in env_changes.items():
         if v is None:
@@ -173,25 +173,43 @@ def _run(env_changes: dict[str, str | None]) -> subprocess.CompletedProcess:
             env[k] = v
     env.pop("PYOPENGL_PLATFORM", None)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    return subprocess.run([sys.executable, "-c", _TINY_RENDER], check=False, env=env, capture_output=True, text=True,
-                          timeout=300, cwd=root)
+    return subprocess.Popen([sys.executable, "-c", _TINY_RENDER], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=root)
+
+
+def _finish(proc: subprocess.Popen) -> subprocess.CompletedProcess:
+    try:
+        out, err = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def _run(env_changes: dict[str, str | None]) -> subprocess.CompletedProcess:
+    return _finish(_start(env_changes))
 
 
 def test_bad_mujoco_gl_names_the_variable():
-    """Each in a fresh process: a failed GL start leaves PyOpenGL unusable in the process that tried."""
-    r = _run({"MUJOCO_GL": "vulkan"})  # refused by `import mujoco` itself
-    assert r.returncode != 0 and "MUJOCO_GL" in r.stderr and "vulkan" in r.stderr
-    r = _run({"MUJOCO_GL": "off"})  # MuJoCo without GL: the rasterizer says what to set
-    assert r.returncode != 0 and "MUJOCO_GL='off' gives the rasterizer no OpenGL" in r.stderr and "egl" in r.stderr
-    # A valid backend that cannot start here: EGL with no driver (an empty vendor list for libglvnd).
-    r = _run({"MUJOCO_GL": "egl", "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent.json"})
-    assert r.returncode != 0 and "MUJOCO_GL='egl': could not create an OpenGL context" in r.stderr
-    # Unset: egl is tried, then osmesa; either osmesa renders, or the error names both.
-    r = _run({"MUJOCO_GL": None, "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent.json"})
-    if r.returncode == 0:
-        assert "backend osmesa seg 7" in r.stdout
+    """Each in a fresh process: a failed GL start leaves PyOpenGL unusable in the process that tried.
+    The four run at once: each is mostly the interpreter's imports."""
+    no_driver = "/nonexistent.json"  # a valid backend that cannot start here: an empty vendor list for libglvnd
+    procs = [_start(env) for env in (
+        {"MUJOCO_GL": "vulkan"},  # refused by `import mujoco` itself
+        {"MUJOCO_GL": "off"},  # MuJoCo without GL: the rasterizer says what to set
+        {"MUJOCO_GL": "egl", "__EGL_VENDOR_LIBRARY_FILENAMES": no_driver},
+        {"MUJOCO_GL": None, "__EGL_VENDOR_LIBRARY_FILENAMES": no_driver},  # unset: egl is tried, then osmesa
+    )]
+    vulkan, off, egl, unset = [_finish(p) for p in procs]
+    assert vulkan.returncode != 0 and "MUJOCO_GL" in vulkan.stderr and "vulkan" in vulkan.stderr
+    assert off.returncode != 0 and "egl" in off.stderr
+    assert "MUJOCO_GL='off' gives the rasterizer no OpenGL" in off.stderr
+    assert egl.returncode != 0 and "MUJOCO_GL='egl': could not create an OpenGL context" in egl.stderr
+    # Either osmesa renders, or the error names both.
+    if unset.returncode == 0:
+        assert "backend osmesa seg 7" in unset.stdout
     else:
-        assert "MUJOCO_GL is unset" in r.stderr and "egl:" in r.stderr and "osmesa:" in r.stderr
+        assert "MUJOCO_GL is unset" in unset.stderr and "egl:" in unset.stderr and "osmesa:" in unset.stderr
 
 
 def test_tiny_scene_renders_in_a_fresh_process():

@@ -79,8 +79,10 @@ def test_cast_rays_matches_mjx_ray(mjx_scene):
     accel = R.build_accel(geoms)
     dist_a, idx_a, normal_a = (np.asarray(x) for x in R.cast_rays(None, o, d, accel=accel, bundle=128))
     np.testing.assert_array_equal(idx_a, idx)
-    np.testing.assert_allclose(dist_a, dist, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(normal_a, normal, atol=1e-5)
+    # The two traversals are separate XLA programs: float32 rounding, a few ulps of a 10 m distance,
+    # and a curved surface's normal from the hit point carries that point's error (2.5e-5 seen).
+    np.testing.assert_allclose(dist_a, dist, rtol=4e-6, atol=1e-6)
+    np.testing.assert_allclose(normal_a, normal, atol=1e-4)
 
     hit = idx >= 0
     np.testing.assert_allclose(np.linalg.norm(normal[hit], axis=1), 1.0, atol=1e-5)

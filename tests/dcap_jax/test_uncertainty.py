@@ -110,7 +110,9 @@ def test_flag_off_leaves_parameters_and_outputs_unchanged_and_the_readout_leaves
     g_off, out_off = grads(base, p_off, configs.LossConfig())
     g_read, out_on = grads(cfg, p_on, spec)
     assert set(out_off) == {"pose_enc"} and set(out_on) == {"pose_enc", "log_scale"}
-    np.testing.assert_array_equal(np.asarray(out_on["pose_enc"]), np.asarray(out_off["pose_enc"]))
+    # Equal up to float32 rounding: the two are separate XLA programs (bit-equal at XLA's default
+    # optimization level, a few ulps apart at the suite's level 0).
+    np.testing.assert_allclose(np.asarray(out_on["pose_enc"]), np.asarray(out_off["pose_enc"]), rtol=1e-6, atol=1e-7)
     assert out_on["log_scale"].shape == (3, 6) and out_on["log_scale"].dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(out_on["log_scale"]), np.broadcast_to(LOG_SCALE_INIT, (3, 6)), atol=1e-6)
 
