@@ -5,6 +5,7 @@
     python -m experiments.eval --run runs/held_out_40ft --trailer-types 40ft   # only the 40 ft scenes
     python -m experiments.eval --run runs/default --ensemble runs/default_s1,runs/default_s2 --split val
     python -m experiments.eval --run runs/default --cold-start prior --split val  # first frames: the prior
+    python -m experiments.eval --run runs/default --ensemble runs/default_noimg --gate-straight 0.02,0.05 --split val
 
 Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
 for "Static Calibration" and the run's dCAP variant, then the same per maneuver and by time since
@@ -49,20 +50,26 @@ def variant_name(model_cfg) -> str:
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
 
 
+def trailer_vo_beta(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
+    """``(N,)`` rad: the trailer cameras' articulation (:func:`runner.trailer_vo_articulation`, the
+    online cue a ``data.kinematic_start="trailer_vo"`` run's prior starts from) on the frames
+    ``(scene_index (N,), frame_index (N,))`` of an export whose scenes are ``scene_names``."""
+    beta = runner.trailer_vo_articulation(root)
+    return np.array([beta[scene_names[int(i)]][int(f)] for i, f in zip(scene_index, frame_index)], np.float32)
+
+
 def trailer_vo_poses(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray,
                      train_split: str = "train", known_types: tuple[str, ...] = ()) -> np.ndarray:
-    """``(N, 4, 4)``: the row ``runner.KINEMATICS_VO`` (the trailer cameras' articulation,
-    :func:`runner.trailer_vo_articulation`, through the lever arms measured on ``train_split``, of
-    the nearest of ``known_types`` where given) on the frames ``(scene_index (N,), frame_index
-    (N,))`` of an export whose scenes are ``scene_names``: the articulation a
-    ``data.kinematic_start="trailer_vo"`` run's prior starts from, on the frames it predicted."""
-    beta = runner.trailer_vo_articulation(root)
+    """``(N, 4, 4)``: the row ``runner.KINEMATICS_VO`` (:func:`trailer_vo_beta` through the lever
+    arms measured on ``train_split``, of the nearest of ``known_types`` where given) on the frames
+    ``(scene_index (N,), frame_index (N,))``: the articulation a ``data.kinematic_start="trailer_vo"``
+    run's prior starts from, on the frames it predicted."""
+    b = trailer_vo_beta(root, scene_names, scene_index, frame_index)
     geoms = runner.workshop_geometry(root, train_split)
     if known_types:
         geoms = {t: g for t, g in geoms.items() if t in known_types}
     types = runner.scene_trailer_types(root)
     names = [scene_names[int(i)] for i in scene_index]
-    b = np.array([beta[n][int(f)] for n, f in zip(names, frame_index)], np.float32)
     of = np.array([runner.nearest_trailer_type(types[n], geoms) for n in names])
     T = np.empty((len(names), 4, 4))
     for t in np.unique(of):
@@ -71,9 +78,16 @@ def trailer_vo_poses(root: str, scene_names, scene_index: np.ndarray, frame_inde
     return T
 
 
+def gate_straight(T_run: np.ndarray, T_straight: np.ndarray, beta: np.ndarray, tau: float) -> np.ndarray:
+    """``(N, 4, 4)``: ``T_straight`` on the frames whose articulation ``beta (N,)`` (the trailer
+    cameras' online cue) lies within ``tau`` rad of straight, ``T_run`` elsewhere."""
+    return np.where((np.abs(beta) < tau)[:, None, None], T_straight, T_run)
+
+
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
                  trailer_types: tuple[str, ...] = (), measured_geometry: bool = False,
-                 ensemble: tuple[str, ...] = (), cold_start: str | None = None) -> dict:
+                 ensemble: tuple[str, ...] = (), cold_start: str | None = None,
+                 gate_taus: tuple[float, ...] = ()) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
     training selects on), on its scenes of ``trailer_types`` only when given.
@@ -89,6 +103,11 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     (:func:`dcap_jax.stt4at.geometry.mean_pose`), a row next to the run's own. Members must read
     the same dataset at the same image size with the same truck inputs.
 
+    ``gate_taus``: for a ``data.kinematic_start="trailer_vo"`` run with an ensemble, a row per
+    ``tau`` that takes the first member's pose on the frames where the trailer cameras put the
+    trailer within ``tau`` rad of straight and the run's elsewhere (:func:`gate_straight`; the
+    member: the same recipe without images, whose corrections transfer on straight road).
+
     ``cold_start`` (``"network"`` / ``"prior"``): score the checkpoints with this
     ``DCAPConfig.cold_start`` instead of the one they were trained with (an inference-time rule:
     the parameters are the same).
@@ -98,6 +117,14 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     "clip_time_table"}``; also written to ``<run_dir>/eval_<split>_<step>[tags].{json,md}``.
     """
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
+    if gate_taus and not ensemble:
+        raise ValueError("gate_taus needs an ensemble member: the network whose pose is taken near straight")
+    if gate_taus and cfg.data.kinematic_start != "trailer_vo":
+        raise ValueError(f"gate_taus gates by the trailer cameras' articulation: {run_dir} has "
+                         f"data.kinematic_start={cfg.data.kinematic_start!r}, not 'trailer_vo'")
+    if any(not (np.isfinite(t) and t > 0) for t in gate_taus):
+        raise ValueError(f"gate_taus must be positive radians, got {gate_taus}")
+
     def with_rule(m):
         return m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
 
@@ -148,6 +175,12 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])
+    if gate_taus:
+        beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"])
+        for tau in gate_taus:
+            T_gate = gate_straight(pred["T_pred"], members[1], beta, tau)
+            name = f"{variant_name(model_cfg)}, {ensemble[0]} within {tau:g} rad of straight"
+            errors[name] = metrics.pose_errors(T_gate, pred["T_gt"])
     summaries = {name: metrics.summarize(e, groups=names) for name, e in errors.items()}
     clip_time = metrics.clip_time_groups(pred["frame_index"])
     by_clip_time = {}
@@ -164,6 +197,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "trailer_types": list(trailer_types),
         "measured_geometry": measured_geometry,
         "ensemble": [str(run_dir), *map(str, ensemble)] if ensemble else [],
+        "gate_taus": list(gate_taus),
         "cold_start": model_cfg.cold_start,
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
@@ -175,7 +209,8 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
             {f"{name} / {t}": s for name, groups in by_clip_time.items() for t, s in groups.items()}),
     }
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
-           + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else ""))
+           + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else "")
+           + ("_gate" + "-".join(f"{t:g}" for t in gate_taus) if gate_taus else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
     tmp = out.with_name(f".{out.name}.md.tmp")
@@ -199,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated further run folders (other seeds): adds their mean pose as a row")
     parser.add_argument("--cold-start", choices=("network", "prior"), default=None,
                         help="score with this cold-start rule instead of the run's (model.cold_start)")
+    parser.add_argument("--gate-straight", default="",
+                        help="comma-separated radians, with --ensemble RUN_NO_IMAGES on a trailer_vo run: a row "
+                             "per value taking the member's pose where the trailer cameras put the trailer "
+                             "within it of straight")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -212,8 +251,12 @@ def main(argv: list[str] | None = None) -> int:
     for member in members:
         if not os.path.isdir(member):
             parser.error(f"ensemble run folder {member} does not exist")
+    try:
+        taus = tuple(float(t) for t in args.gate_straight.split(",") if t)
+    except ValueError:
+        parser.error(f"--gate-straight takes comma-separated radians, got {args.gate_straight!r}")
     result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members,
-                          args.cold_start)
+                          args.cold_start, taus)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])

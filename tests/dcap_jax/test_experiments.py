@@ -592,6 +592,15 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     cfg = configs.TrainConfig()
     with pytest.raises(ValueError, match="kinematic_start='zero'.*no trailer_cue"):
         calibrator.load_calibrator("runs/some_run", trailer_cue=object())
+    # experiments.eval's gate reads the same cue: the member's pose within tau of straight.
+    got = evaluate.trailer_vo_beta(root, index.scene_names, index.scene_index[order], index.frame_index[order])
+    np.testing.assert_allclose(got, beta, atol=1e-6)
+    gated = evaluate.gate_straight(np.zeros((3, 4, 4)), np.ones((3, 4, 4)), np.array([0.01, -0.03, 0.2]), 0.05)
+    np.testing.assert_array_equal(gated[:, 0, 0], [1.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="needs an ensemble member"):
+        evaluate.evaluate_run("runs/some_run", gate_taus=(0.05,))
+    with pytest.raises(ValueError, match="kinematic_start='zero', not 'trailer_vo'"):
+        evaluate.evaluate_run("runs/some_run", ensemble=("runs/other",), gate_taus=(0.05,))
 
 
 def test_trailer_yaw_cue_streams_the_batch_articulation(export_root, tmp_path, monkeypatch):
