@@ -210,7 +210,8 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     }
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
            + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else "")
-           + ("_gate" + "-".join(f"{t:g}" for t in gate_taus) if gate_taus else ""))
+           # No dots: the suffix is set with Path.with_suffix.
+           + ("_gate" + "-".join(f"{t:g}".replace(".", "p") for t in gate_taus) if gate_taus else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
     tmp = out.with_name(f".{out.name}.md.tmp")
