@@ -256,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
         taus = tuple(float(t) for t in args.gate_straight.split(",") if t)
     except ValueError:
         parser.error(f"--gate-straight takes comma-separated radians, got {args.gate_straight!r}")
+    if taus and not members:
+        parser.error("--gate-straight needs --ensemble RUN_NO_IMAGES: the network whose pose is taken near straight")
     result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members,
                           args.cold_start, taus)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
