@@ -40,7 +40,7 @@ from flax import struct
 
 from dcap_jax.baselines import hitch
 from dcap_jax.baselines.trailer_vo import TrailerYawCue
-from dcap_jax.models.dcap import DCAP, DCAPConfig, needs_arms
+from dcap_jax.models.dcap import DCAP, DCAPConfig, apply_straight_prior, needs_arms
 from dcap_jax.stt4at import geometry
 
 
@@ -115,7 +115,7 @@ def calibrator_step(
         method=DCAP.decode,
     )
     new_state = CalibratorState(window_rear[1:], window_ego[1:], window_valid[1:], new_kin, jnp.ones((), bool))
-    return new_state, out["pose_enc"][0]
+    return new_state, apply_straight_prior(cfg, out["pose_enc"], kin, arms)[0]
 
 
 class DynamicCalibrator:

@@ -147,8 +147,10 @@ def predict_step(params: Any, batch: dict, model_cfg: Any) -> dict[str, jax.Arra
     """Predictions for the last frame of each sample: ``{"T_pred": (B, 4, 4)}``, plus
     ``"log_scale" (B, 6)`` (the predicted Laplace scales of the pose error) with ``model_cfg.uncertainty``."""
     images, ego, valid = model_inputs(batch)
-    out = dcap.DCAP(model_cfg).apply(params, images, ego, valid, **extra_inputs(batch))
-    return {"T_pred": geo.encoding_to_pose(out["pose_enc"][:, -1]),
+    extra = extra_inputs(batch)
+    out = dcap.DCAP(model_cfg).apply(params, images, ego, valid, **extra)
+    pose_enc = dcap.apply_straight_prior(model_cfg, out["pose_enc"], extra.get("kin"), extra.get("arms"))
+    return {"T_pred": geo.encoding_to_pose(pose_enc[:, -1]),
             **({"log_scale": out["log_scale"]} if "log_scale" in out else {})}
 
 

@@ -6,6 +6,7 @@
     python -m experiments.eval --run runs/default --ensemble runs/default_s1,runs/default_s2 --split val
     python -m experiments.eval --run runs/default --cold-start prior --split val  # first frames: the prior
     python -m experiments.eval --run runs/default --ensemble runs/default_noimg --gate-straight 0.02,0.05 --split val
+    python -m experiments.eval --run runs/default --gate-straight 0.02,0.05 --split val   # the cue's own pose there
 
 Prints a markdown table (ΔT, Δx, Δy, Δz in meters, RRA in radians; the paper's Table 2 columns)
 for "Static Calibration" and the run's dCAP variant, then the same per maneuver and by time since
@@ -46,7 +47,9 @@ def variant_name(model_cfg) -> str:
     extras = [name for on, name in ((model_cfg.pose_head == "hitch", "hitch head"),
                                     (model_cfg.kinematic_prior, "kinematic prior"),
                                     (not model_cfg.use_images, "no images"),
-                                    (model_cfg.cold_start == "prior", "cold start from the prior")) if on]
+                                    (model_cfg.cold_start == "prior", "cold start from the prior"),
+                                    (model_cfg.straight_prior > 0,
+                                     f"the prior's pose within {model_cfg.straight_prior:g} rad of straight")) if on]
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
 
 
@@ -87,7 +90,7 @@ def gate_straight(T_run: np.ndarray, T_straight: np.ndarray, beta: np.ndarray, t
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
                  trailer_types: tuple[str, ...] = (), measured_geometry: bool = False,
                  ensemble: tuple[str, ...] = (), cold_start: str | None = None,
-                 gate_taus: tuple[float, ...] = ()) -> dict:
+                 gate_taus: tuple[float, ...] = (), straight_prior: float | None = None) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
     training selects on), on its scenes of ``trailer_types`` only when given.
@@ -103,10 +106,14 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     (:func:`dcap_jax.stt4at.geometry.mean_pose`), a row next to the run's own. Members must read
     the same dataset at the same image size with the same truck inputs.
 
-    ``gate_taus``: for a ``data.kinematic_start="trailer_vo"`` run with an ensemble, a row per
-    ``tau`` that takes the first member's pose on the frames where the trailer cameras put the
-    trailer within ``tau`` rad of straight and the run's elsewhere (:func:`gate_straight`; the
-    member: the same recipe without images, whose corrections transfer on straight road).
+    ``gate_taus``: for a ``data.kinematic_start="trailer_vo"`` run, a row per ``tau`` that takes
+    another pose on the frames where the trailer cameras put the trailer within ``tau`` rad of
+    straight and the run's elsewhere (:func:`gate_straight`): with an ensemble its first member's
+    (the same recipe without images, whose corrections transfer on straight road), without one
+    the cue's own (the row ``runner.KINEMATICS_VO``, what the prior starts from).
+
+    ``straight_prior`` (rad): score with this ``DCAPConfig.straight_prior`` (the prior's own pose
+    near straight) instead of the run's; an inference rule, the parameters are the same.
 
     ``cold_start`` (``"network"`` / ``"prior"``): score the checkpoints with this
     ``DCAPConfig.cold_start`` instead of the one they were trained with (an inference-time rule:
@@ -117,16 +124,15 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     "clip_time_table"}``; also written to ``<run_dir>/eval_<split>_<step>[tags].{json,md}``.
     """
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
-    if gate_taus and not ensemble:
-        raise ValueError("gate_taus needs an ensemble member: the network whose pose is taken near straight")
+    if any(not (np.isfinite(t) and t > 0) for t in gate_taus):
+        raise ValueError(f"gate_taus must be positive radians, got {gate_taus}")
     if gate_taus and cfg.data.kinematic_start != "trailer_vo":
         raise ValueError(f"gate_taus gates by the trailer cameras' articulation: {run_dir} has "
                          f"data.kinematic_start={cfg.data.kinematic_start!r}, not 'trailer_vo'")
-    if any(not (np.isfinite(t) and t > 0) for t in gate_taus):
-        raise ValueError(f"gate_taus must be positive radians, got {gate_taus}")
 
     def with_rule(m):
-        return m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
+        m = m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
+        return m if straight_prior is None else dataclasses.replace(m, straight_prior=straight_prior)
 
     model_cfg = with_rule(model_cfg)
     model_cfg.validate()
@@ -177,9 +183,10 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])
     if gate_taus:
         beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"])
+        T_near, near = (members[1], ensemble[0]) if ensemble else (T_cue, "the cue")
         for tau in gate_taus:
-            T_gate = gate_straight(pred["T_pred"], members[1], beta, tau)
-            name = f"{variant_name(model_cfg)}, {ensemble[0]} within {tau:g} rad of straight"
+            T_gate = gate_straight(pred["T_pred"], T_near, beta, tau)
+            name = f"{variant_name(model_cfg)}, {near} within {tau:g} rad of straight"
             errors[name] = metrics.pose_errors(T_gate, pred["T_gt"])
     summaries = {name: metrics.summarize(e, groups=names) for name, e in errors.items()}
     clip_time = metrics.clip_time_groups(pred["frame_index"])
@@ -210,6 +217,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     }
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
            + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else "")
+           + (f"_straight{straight_prior:g}".replace(".", "p") if straight_prior is not None else "")
            # No dots: the suffix is set with Path.with_suffix.
            + ("_gate" + "-".join(f"{t:g}".replace(".", "p") for t in gate_taus) if gate_taus else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
@@ -235,10 +243,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated further run folders (other seeds): adds their mean pose as a row")
     parser.add_argument("--cold-start", choices=("network", "prior"), default=None,
                         help="score with this cold-start rule instead of the run's (model.cold_start)")
+    parser.add_argument("--straight-prior", type=float, default=None,
+                        help="score with this inference rule instead of the run's (model.straight_prior, rad): "
+                             "the prior's own pose within it of straight")
     parser.add_argument("--gate-straight", default="",
-                        help="comma-separated radians, with --ensemble RUN_NO_IMAGES on a trailer_vo run: a row "
-                             "per value taking the member's pose where the trailer cameras put the trailer "
-                             "within it of straight")
+                        help="comma-separated radians, on a trailer_vo run: a row per value taking another "
+                             "pose where the trailer cameras put the trailer within it of straight: the "
+                             "--ensemble member's (the recipe without images), else the cue's own")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
@@ -256,10 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         taus = tuple(float(t) for t in args.gate_straight.split(",") if t)
     except ValueError:
         parser.error(f"--gate-straight takes comma-separated radians, got {args.gate_straight!r}")
-    if taus and not members:
-        parser.error("--gate-straight needs --ensemble RUN_NO_IMAGES: the network whose pose is taken near straight")
     result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members,
-                          args.cold_start, taus)
+                          args.cold_start, taus, args.straight_prior)
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])

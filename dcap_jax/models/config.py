@@ -10,6 +10,7 @@ and a 2048-wide decoder whose CCA, CTA and refinement parameter counts match the
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 
@@ -77,6 +78,13 @@ class DCAPConfig:
     # the prior pose, the truck straight through the workshop lever arms, as a calibrator that
     # starts from the workshop calibration would; frames with history are the network's.
     cold_start: str = "network"
+    # Inference rule, rad (0: off): where the kinematic prior puts the trailer within this of
+    # straight (|kin[:, 0]| < straight_prior), the pose is the prior's own, the network's
+    # elsewhere (dcap.apply_straight_prior). Applied by prediction and the streaming calibrator, not
+    # by the training loss, so a run trains the same with it on or off. On unseen towns the image
+    # network's corrections on straight road cost more than they give (docs/results.md,
+    # pose_cuegate_val).
+    straight_prior: float = 0.0
 
     @property
     def token_dim(self) -> int:
@@ -115,6 +123,10 @@ class DCAPConfig:
             raise ValueError("cold_start='prior' needs the lever arms: pose_head='hitch' or kinematic_prior=True")
         if self.cold_start == "prior" and self.queue_len < 2:
             raise ValueError("cold_start='prior' needs queue_len >= 2 (with one frame no sample has history)")
+        if not (math.isfinite(self.straight_prior) and self.straight_prior >= 0):
+            raise ValueError(f"straight_prior must be >= 0 radians, got {self.straight_prior!r}")
+        if self.straight_prior > 0 and not self.kinematic_prior:
+            raise ValueError("straight_prior > 0 takes the kinematic prior's pose: it needs kinematic_prior=True")
 
 
 ENCODER_PRESETS: dict[str, dict] = {

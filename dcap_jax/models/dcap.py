@@ -49,7 +49,7 @@ from dcap_jax.models.head import hitch_pose
 from dcap_jax.models.refine import PoseRefiner
 
 __all__ = ["DCAP", "DCAPConfig", "get_config", "validate_inputs", "trainable_mask", "param_counts", "example_inputs",
-           "example_hitch_inputs", "needs_arms"]
+           "example_hitch_inputs", "needs_arms", "apply_straight_prior"]
 
 
 class DCAP(nn.Module):
@@ -257,6 +257,20 @@ def validate_inputs(
     mask = None if camera_mask is None else _host_value(camera_mask)
     if mask is not None and not np.all(mask.any(axis=1)):
         raise ValueError("camera_mask has a sample with no camera at all")
+
+
+def apply_straight_prior(cfg: DCAPConfig, pose_enc: jax.Array, kin: jax.Array | None,
+                         arms: jax.Array | None) -> jax.Array:
+    """The inference rule ``cfg.straight_prior``: ``pose_enc (B, I, 7)`` with every iteration's pose
+    replaced by the kinematic prior's own (yaw ``-kin[:, 0]`` through the lever arms ``arms (B, 2, 4,
+    4)``, as the prior starts) on the samples whose ``|kin[:, 0]|`` is below it; unchanged when off."""
+    if cfg.straight_prior <= 0:
+        return pose_enc
+    beta = kin[:, 0].astype(jnp.float32)
+    zero = jnp.zeros_like(beta)
+    prior = hitch_pose(jnp.stack([zero, zero, -beta], -1), arms.astype(jnp.float32))  # (B, 7)
+    near = jnp.abs(beta) < cfg.straight_prior
+    return jnp.where(near[:, None, None], prior[:, None].astype(pose_enc.dtype), pose_enc)
 
 
 def trainable_mask(params, cfg: DCAPConfig):

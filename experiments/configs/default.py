@@ -1,46 +1,54 @@
 """Default run of `make train`: tiny dCAP with the hitch head and the kinematic prior started where
 the trailer's own cameras put it, augmented, on the `default` benchmark (84 scenes, 2,016 frames,
-held-out-town test split).
+held-out-town test split), and near straight road the prior's own pose.
 
 Run:
     make train
     # or: python -m experiments.train --config default
 
 This is experiments/configs/zero_start.py (the default of the fifth to ninth sessions; its
-docstring says what each of its choices is and how it was chosen) with one change,
-``data.kinematic_start="trailer_vo"``: the kinematic prior's articulation is the online estimate
-of the row "Hitch kinematics + trailer-camera yaw (vision, no GNSS)", the hitch model integrated
-from the wheel odometry from the start that best explains the trailer cameras' yaw increments so
-far (:class:`dcap_jax.baselines.trailer_vo.TrailerYawCue`; two-view geometry under the trailer's
-wheel constraint, fitted on the training split only). Vision only: no GNSS anywhere. The
-increments are measured once per export (OpenCV, about 3 minutes for data/default on 2 cores) and
-kept in runs/trailer_vo; the streaming calibrator computes the same cue frame by frame
-(``load_calibrator(run, geometry=..., trailer_cue=runner.trailer_yaw_cue(export, trailer_type))``).
-Chosen on val (0.066 m against 0.237 m for the prior from zero, session 9).
+docstring says what each of its choices is and how it was chosen) with two changes:
 
-Expected on the 2-core CPU (a fresh clone, 2026-12-24, the CPU shared with two helpers' jobs): 12 min
-3 s in all with the venv build (data/default 4.4 min, the trailer cameras' increments 3.3 min,
-1,728 training steps 2.1 min, then the two evaluations); then, next to static calibration and the
-cue alone (the row the prior starts from, without the network),
+* ``data.kinematic_start="trailer_vo"`` (session 10): the kinematic prior's articulation is the
+  online estimate of the row "Hitch kinematics + trailer-camera yaw (vision, no GNSS)", the hitch
+  model integrated from the wheel odometry from the start that best explains the trailer cameras'
+  yaw increments so far (:class:`dcap_jax.baselines.trailer_vo.TrailerYawCue`; two-view geometry
+  under the trailer's wheel constraint, fitted on the training split only). Vision only: no GNSS
+  anywhere. The increments are measured once per export (OpenCV, about 3 minutes for data/default
+  on 2 cores) and kept in runs/trailer_vo; the streaming calibrator computes the same cue frame by
+  frame (``load_calibrator(run, geometry=..., trailer_cue=runner.trailer_yaw_cue(export,
+  trailer_type))``). Chosen on val (0.066 m against 0.237 m for the prior from zero, session 9).
+* ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
+  calibrator; the training loss is unchanged, so the network trains exactly as before). Where the
+  cue puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
+  elsewhere. On unseen towns the image network's corrections on straight road cost more than they
+  give. The tau was chosen on three val splits (the default val, Town01 held out, Town02 held
+  out): 0.1023 m on average against 0.1091 without the rule, better on each
+  (docs/results.md, ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md).
+
+Expected on the 2-core CPU (the rows of this config's checkpoint, runs/default, trained by
+``make train`` on a fresh clone in session 10 and scored with the rule in session 11; training is
+unchanged by the rule), next to static calibration and the cue alone (the row the prior starts
+from, without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
     | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.093 | 0.076 | 0.022 | 0.032 | 0.008 |
-    | dCAP (..., hitch head, kinematic prior) | 0.066 | 0.058 | 0.014 | 0.013 | 0.006 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.062 | 0.055 | 0.012 | 0.013 | 0.005 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
     | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.148 | 0.132 | 0.020 | 0.033 | 0.011 |
-    | dCAP (..., hitch head, kinematic prior) | 0.189 | 0.172 | 0.033 | 0.041 | 0.018 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.161 | 0.148 | 0.019 | 0.040 | 0.013 |
 
-(session 9's run of this config, then named trailer_vo_prior, on another generation of data/default,
-printed the same dCAP rows.)
+Session 10's fresh clone took 12 min 3 s in all with the venv build (data/default 4.4 min, the
+trailer cameras' increments 3.3 min, 1,728 training steps 2.1 min, then the two evaluations).
 
-On test dCAP is 7.8x better than static in ΔT and 5.9x in RRA (the vision issue asks 10x), under
-the paper's 0.45 m / 0.04 rad, but behind the cue alone: on unseen towns the network's corrections
-cost more than they give (most of it on near-straight road), on val they help. The prior from zero
-(zero_start) scores 0.550 m / 0.048 rad on test (docs/results.md, ``make_train_default_test``,
-``pose_default_test_vo_by_articulation``).
+On test dCAP is 9.2x better than static in ΔT and 8.4x in RRA (without the rule 7.8x / 5.9x,
+0.189 m / 0.018 rad; the vision issue asks 10x), under the paper's 0.45 m / 0.04 rad, still behind
+the cue alone: in the test towns' turns the image network's corrections cost too, which no val
+split shows (docs/results.md, ``pose_default_test_vo_no_images_diagnostic``). The prior from zero
+(zero_start) scores 0.550 m / 0.048 rad on test.
 """
 
 import dataclasses
@@ -50,4 +58,5 @@ from experiments.configs import zero_start
 
 def get_config():
     cfg = zero_start.get_config()
-    return dataclasses.replace(cfg, name="default", data=dataclasses.replace(cfg.data, kinematic_start="trailer_vo"))
+    return dataclasses.replace(cfg, name="default", model={**cfg.model, "straight_prior": 0.05},
+                               data=dataclasses.replace(cfg.data, kinematic_start="trailer_vo"))

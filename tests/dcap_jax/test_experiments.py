@@ -597,10 +597,10 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     np.testing.assert_allclose(got, beta, atol=1e-6)
     gated = evaluate.gate_straight(np.zeros((3, 4, 4)), np.ones((3, 4, 4)), np.array([0.01, -0.03, 0.2]), 0.05)
     np.testing.assert_array_equal(gated[:, 0, 0], [1.0, 1.0, 0.0])
-    with pytest.raises(ValueError, match="needs an ensemble member"):
-        evaluate.evaluate_run("runs/some_run", gate_taus=(0.05,))
     with pytest.raises(ValueError, match="kinematic_start='zero', not 'trailer_vo'"):
-        evaluate.evaluate_run("runs/some_run", ensemble=("runs/other",), gate_taus=(0.05,))
+        evaluate.evaluate_run("runs/some_run", gate_taus=(0.05,))
+    with pytest.raises(ValueError, match="positive radians"):
+        evaluate.evaluate_run("runs/some_run", gate_taus=(-0.05,))
 
 
 def test_trailer_yaw_cue_streams_the_batch_articulation(export_root, tmp_path, monkeypatch):

@@ -225,3 +225,38 @@ def test_calibrator_carries_the_prior_like_the_batch(hitch_model):
     with pytest.raises(ValueError, match="kinematic_prior=False"):
         DynamicCalibrator(no_prior, params, geom, trailer_cue=cue)
 
+    # The inference rule straight_prior: the first two frames (cue 0.05 and 0.10 rad) are within
+    # 0.12 rad of straight and get the prior's own pose; the later ones stay the network's.
+    near_cfg = dataclasses.replace(cfg, straight_prior=0.12)
+    calib = DynamicCalibrator(near_cfg, params, geom, trailer_cue=Cue())
+    for t in range(6):
+        calib.step(np.asarray(seq_images[t]), np.asarray(ego_seq[t]), trailer_images_t=gray, odometry_t=(5.0, 0.1 * t))
+        if t < 2:
+            prior = hitch_pose(jnp.array([[0.0, 0.0, -cue_beta[t]]], jnp.float32), arms[:1])[0]
+            np.testing.assert_allclose(calib.last_pose_enc, np.broadcast_to(prior, batched_cue[t].shape), atol=1e-6)
+        else:
+            np.testing.assert_allclose(calib.last_pose_enc, batched_cue[t], atol=5e-5)
+
+
+def test_straight_prior_rule_takes_the_prior_near_straight_only():
+    from dcap_jax.models.dcap import apply_straight_prior
+
+    cfg = get_config("tiny", pose_head="hitch", kinematic_prior=True, straight_prior=0.05)
+    arms = jnp.broadcast_to(hitch.lever_arms(_geom()), (3, 2, 4, 4))
+    kin = jnp.array([[0.01, 1.0], [-0.04, 0.5], [0.3, 0.1]], jnp.float32)
+    net = jax.random.normal(jax.random.key(0), (3, 2, 7))
+    out = apply_straight_prior(cfg, net, kin, arms)
+    prior = hitch_pose(jnp.stack([jnp.zeros(3), jnp.zeros(3), -kin[:, 0]], -1), arms)
+    for i in (0, 1):  # every refinement iteration of a near-straight sample
+        np.testing.assert_array_equal(out[i], np.broadcast_to(prior[i], (2, 7)))
+    np.testing.assert_array_equal(out[2], net[2])
+    # The prior's pose is the straight truck's at zero articulation and bends with it.
+    T0 = geo.encoding_to_pose(hitch_pose(jnp.zeros((1, 3)), arms[:1])[0])
+    np.testing.assert_allclose(T0, hitch.front_rear_from_articulation(jnp.zeros(()), _geom()), atol=1e-5)
+    off = dataclasses.replace(cfg, straight_prior=0.0)
+    np.testing.assert_array_equal(apply_straight_prior(off, net, kin, arms), net)
+    with pytest.raises(ValueError, match="straight_prior must be >= 0"):
+        get_config("tiny", kinematic_prior=True, straight_prior=-0.1).validate()
+    with pytest.raises(ValueError, match="needs kinematic_prior=True"):
+        get_config("tiny", straight_prior=0.1).validate()
+

@@ -278,6 +278,8 @@ def test_experiment_configs_load_and_describe_themselves(name):
     # make train's default starts its prior from the trailer cameras; the configs whose rows were
     # measured with the prior from zero keep it.
     assert cfg.data.kinematic_start == ("trailer_vo" if name in ("default", "gpu_trailer_vo") else "zero")
+    # Only make train's default takes the prior's own pose near straight (an inference rule).
+    assert model_cfg.straight_prior == (0.05 if name == "default" else 0.0)
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
