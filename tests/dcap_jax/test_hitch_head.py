@@ -238,6 +238,21 @@ def test_calibrator_carries_the_prior_like_the_batch(hitch_model):
             np.testing.assert_allclose(calib.last_pose_enc, batched_cue[t], atol=5e-5)
 
 
+def test_prediction_applies_the_straight_prior_rule(hitch_model):
+    """The batch prediction (experiments.eval, per-epoch validation) takes the rule: the sample at
+    zero articulation gets the straight truck, the bent ones stay the network's."""
+    from dcap_jax import train as tr
+
+    cfg, params, (images, ego, valid), arms, kin = hitch_model
+    batch = {"images": images, "ego_motion": ego, "history_valid": valid, "arms": arms, "kin": kin}
+    off = tr.predict_step(params, batch, cfg)["T_pred"]
+    on = tr.predict_step(params, batch, dataclasses.replace(cfg, straight_prior=0.1))["T_pred"]
+    straight = geo.encoding_to_pose(hitch_pose(jnp.zeros((1, 3)), arms[:1])[0])
+    np.testing.assert_allclose(on[0], straight, atol=1e-6)
+    assert float(jnp.abs(off[0] - straight).max()) > 1e-4  # the network's own pose differs there
+    np.testing.assert_array_equal(on[1:], off[1:])
+
+
 def test_straight_prior_rule_takes_the_prior_near_straight_only():
     from dcap_jax.models.dcap import apply_straight_prior
 
