@@ -1,4 +1,4 @@
-"""Training-time image augmentation for dCAP: colour jitter, small crops/scales, camera dropout.
+"""Training-time image augmentation for dCAP: colour jitter (hue too), small crops/scales, camera dropout.
 
 Pure jnp functions of a PRNG key, applied inside the jitted train step to a batch
 ``images (B, Q, S, H, W, 3)`` float in [0, 1]::
@@ -33,9 +33,13 @@ class AugmentConfig:
     saturation: float = 0.0  # factor about the grey value, uniform in [1 - s, 1 + s]
     crop: float = 0.0  # largest fraction of each side cropped away (then resized back)
     camera_dropout: float = 0.0  # probability that a camera of a training sample is dropped
+    # Largest hue rotation, a fraction of half the colour circle: uniform in [-hue, hue] * 180 deg
+    # about the grey axis (grey and each pixel's mean intensity stay). A town's palette then
+    # carries no label: the test towns' colours are never seen in training.
+    hue: float = 0.0
 
     def validate(self) -> None:
-        for name in ("brightness", "contrast", "saturation", "crop", "camera_dropout"):
+        for name in ("brightness", "contrast", "saturation", "crop", "camera_dropout", "hue"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
                 raise ValueError(f"augment.{name} must be in [0, 1), got {v}")
@@ -55,9 +59,24 @@ def colour_jitter(key: jax.Array, images: jax.Array, cfg: AugmentConfig) -> jax.
     sat = jax.random.uniform(ks, shape, minval=1 - cfg.saturation, maxval=1 + cfg.saturation)
     grey = images.mean(axis=-1, keepdims=True)
     x = grey + sat * (images - grey)
+    if cfg.hue > 0:
+        # Its own key (fold_in, not a fourth split): with hue off the draws stay those of before.
+        theta = jax.random.uniform(jax.random.fold_in(key, 3), (b, s), minval=-jnp.pi * cfg.hue,
+                                   maxval=jnp.pi * cfg.hue)
+        x = rotate_hue(x, theta)
     mean = x.mean(axis=(-3, -2, -1), keepdims=True)
     x = mean + contrast * (x - mean) + bright
     return jnp.clip(x, 0.0, 1.0)
+
+
+def rotate_hue(images: jax.Array, theta: jax.Array) -> jax.Array:
+    """``images (B, Q, S, H, W, 3)`` with each (sample, camera)'s colours rotated by ``theta (B, S)``
+    rad about the grey axis (Rodrigues' formula; 2 pi / 3 takes red to green, green to blue)."""
+    k = jnp.full((3,), 1.0 / jnp.sqrt(3.0), images.dtype)
+    cross = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], images.dtype)
+    c, s = jnp.cos(theta)[..., None, None], jnp.sin(theta)[..., None, None]
+    rot = c * jnp.eye(3, dtype=images.dtype) + s * cross + (1 - c) * jnp.outer(k, k)  # (B, S, 3, 3)
+    return jnp.einsum("bsij,bqshwj->bqshwi", rot, images)
 
 
 def random_crop(key: jax.Array, images: jax.Array, cfg: AugmentConfig,

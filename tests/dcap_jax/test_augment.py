@@ -1,5 +1,7 @@
 """Training augmentations: shapes and masks kept, crops move pixels as the intrinsics say."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,3 +84,24 @@ def test_class_recolour_tints_each_class_of_each_image_by_one_gain():
     # another image, same class: another gain
     assert not np.allclose(ratio[0, 0][np.asarray(seg[0, 0]) == 1][0], ratio[0, 1][np.asarray(seg[0, 1]) == 1][0])
     np.testing.assert_allclose(augment.class_recolour(jax.random.key(1), images, seg, 0.0, 4), images)
+
+
+def test_hue_turns_colours_about_the_grey_axis_and_leaves_the_other_draws():
+    rgb = jnp.zeros((1, 1, 2, 1, 2, 3)).at[0, 0, 0, 0, 0].set(jnp.array([1.0, 0.0, 0.0]))
+    rgb = rgb.at[0, 0, :, 0, 1].set(0.4)  # a grey pixel in both cameras
+    out = augment.rotate_hue(rgb, jnp.array([[2 * jnp.pi / 3, 0.3]]))
+    np.testing.assert_allclose(out[0, 0, 0, 0, 0], [0.0, 1.0, 0.0], atol=1e-6)  # red -> green
+    np.testing.assert_allclose(out[0, 0, :, 0, 1], 0.4, atol=1e-6)  # grey stays grey
+    images = _images()
+    turned = augment.rotate_hue(images, jax.random.uniform(jax.random.key(5), (B, S), minval=-3.0, maxval=3.0))
+    np.testing.assert_allclose(turned.mean(-1), images.mean(-1), atol=1e-6)  # each pixel's intensity
+    # With hue on, brightness, contrast and saturation draw as they did without it.
+    base = augment.AugmentConfig(brightness=0.2, contrast=0.2, saturation=0.2)
+    key = jax.random.key(6)
+    grey = jnp.broadcast_to(images.mean(-1, keepdims=True), images.shape)  # hue does nothing to grey
+    np.testing.assert_allclose(augment.colour_jitter(key, grey, dataclasses.replace(base, hue=0.5)),
+                               augment.colour_jitter(key, grey, base), atol=1e-6)
+    assert float(jnp.abs(augment.colour_jitter(key, images, dataclasses.replace(base, hue=0.5))
+                         - augment.colour_jitter(key, images, base)).max()) > 0.05
+    with pytest.raises(ValueError, match="augment.hue"):
+        augment.AugmentConfig(hue=1.0).validate()
