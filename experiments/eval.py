@@ -206,6 +206,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "ensemble": [str(run_dir), *map(str, ensemble)] if ensemble else [],
         "gate_taus": list(gate_taus),
         "cold_start": model_cfg.cold_start,
+        "straight_prior": model_cfg.straight_prior,
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
         "by_maneuver": by_maneuver,
@@ -215,10 +216,10 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "clip_time_table": metrics.format_pose_table(
             {f"{name} / {t}": s for name, groups in by_clip_time.items() for t, s in groups.items()}),
     }
+    # No dots in the tag: the suffix is set with Path.with_suffix.
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
            + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else "")
            + (f"_straight{straight_prior:g}".replace(".", "p") if straight_prior is not None else "")
-           # No dots: the suffix is set with Path.with_suffix.
            + ("_gate" + "-".join(f"{t:g}".replace(".", "p") for t in gate_taus) if gate_taus else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
