@@ -26,10 +26,10 @@ docstring says what each of its choices is and how it was chosen) with two chang
   out): 0.1023 m on average against 0.1091 without the rule, better on each
   (docs/results.md, ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md).
 
-Expected on the 2-core CPU (the rows of this config's checkpoint, runs/default, trained by
-``make train`` on a fresh clone in session 10 and scored with the rule in session 11; training is
-unchanged by the rule), next to static calibration and the cue alone (the row the prior starts
-from, without the network):
+Expected on the 2-core CPU (a fresh clone of 28a710c, 2026-12-24, nothing else heavy running: 13
+min 0 s in all with the venv build; data/default 4.7 min, the trailer cameras' increments and
+1,728 training steps 6.6 min, then the two evaluations), next to static calibration and the cue
+alone (the row the prior starts from, without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
@@ -40,9 +40,6 @@ from, without the network):
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
     | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.148 | 0.132 | 0.020 | 0.033 | 0.011 |
     | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.161 | 0.148 | 0.019 | 0.040 | 0.013 |
-
-Session 10's fresh clone took 12 min 3 s in all with the venv build (data/default 4.4 min, the
-trailer cameras' increments 3.3 min, 1,728 training steps 2.1 min, then the two evaluations).
 
 On test dCAP is 9.2x better than static in ΔT and 8.4x in RRA (without the rule 7.8x / 5.9x,
 0.189 m / 0.018 rad; the vision issue asks 10x), under the paper's 0.45 m / 0.04 rad, still behind
