@@ -59,10 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     noise0 = fusion.tune_from_split(train)
     T_tr, cov_tr = fusion_table.load_dcap(args.train_dcap, train)
     frame_scale = fusion.fit_dcap_frame_scale(train, T_tr, cov_tr)
-    noise = {(False, False): noise0, (True, False): fusion.tune_dcap_error(train, T_tr, cov_tr, noise0),
-             (False, True): noise0,
-             (True, True): fusion.tune_dcap_error(
-                 train, T_tr, fusion.inflate_dcap_by_frame(cov_tr, train.frame_index, frame_scale), noise0)}
+    noise = {(False, False): noise0, (False, True): noise0,
+             (True, False): fusion_table.dcap_error_noise(train, T_tr, cov_tr, noise0),
+             (True, True): fusion_table.dcap_error_noise(train, T_tr, cov_tr, noise0, frame_scale)}
     T_static = runner.static_per_trailer_type(train)
     cam_ok = fusion_table.camera_ok(sp)
     dcap = fusion_table.load_dcap(os.path.join(args.dcap, "clean.npz"), sp)

@@ -224,6 +224,17 @@ def vo_with_dcap(yaw_in: dict, scale: float) -> dict:
     return {**yaw_in, "trailer_yaw_std": yaw_in["trailer_yaw_std"] * scale}
 
 
+def dcap_error_noise(train: runner.Split, T_dcap: np.ndarray, cov_dcap: np.ndarray, noise: fusion.FusionNoise,
+                     frame_scale: np.ndarray | None = None) -> fusion.FusionNoise:
+    """``noise`` with dCAP's correlated error carried as a state (:func:`fusion.tune_dcap_error`),
+    fitted on the TRAINING split's dCAP predictions ``T_dcap (N, 4, 4)``, ``cov_dcap (N, 6, 6)``
+    and normalized by the std the filter sees: grown by the frame's place in the clip where
+    ``frame_scale`` (:func:`fusion.fit_dcap_frame_scale`) is given."""
+    if frame_scale is not None:
+        cov_dcap = fusion.inflate_dcap_by_frame(cov_dcap, train.frame_index, frame_scale)
+    return fusion.tune_dcap_error(train, T_dcap, cov_dcap, noise)
+
+
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
              cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0,
              vo: tuple | None = None, dcap_skip: int = 0, dcap_frame_scale: np.ndarray | None = None,
@@ -445,10 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("dCAP variance factors by frame in clip (bins from %s) from %s:\n%s", fusion.DCAP_FRAME_EDGES,
                  args.dcap_frame_fit, np.round(frame_scale, 2))
     if args.dcap_error_fit:
-        T_tr, cov_tr = load_dcap(args.dcap_error_fit, train)
-        if frame_scale is not None:  # the correlated error normalized by the grown std the filter sees
-            cov_tr = fusion.inflate_dcap_by_frame(cov_tr, train.frame_index, frame_scale)
-        noise = fusion.tune_dcap_error(train, T_tr, cov_tr, noise)
+        noise = dcap_error_noise(train, *load_dcap(args.dcap_error_fit, train), noise, frame_scale)
         log.info("dCAP error model from %s: tau %s s, correlated share %s", args.dcap_error_fit,
                  np.round(noise.dcap_tau, 2), np.round(noise.dcap_corr, 2))
     T_static = runner.static_per_trailer_type(train)
