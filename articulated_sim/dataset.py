@@ -8,6 +8,7 @@ CLI::
     python -m articulated_sim.dataset --preset mini --out data/m2 --scenes 4 --width 224 --height 128 --workers 2
     python -m articulated_sim.dataset --out data/default_dense --dense    # + depth/class/instance (make pretrain)
     python -m articulated_sim.dataset --rig mirror --out data/default_mirror  # 8 cameras: + 2 mirror cameras
+    python -m articulated_sim.dataset --out data/default_ar --randomize-appearance  # training towns repainted
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
@@ -103,6 +104,9 @@ class DatasetConfig:
     test_towns: int = 2  # towns held out for the test split (their scenes are test, never train/val)
     dense: bool = False  # also write per-pixel depth, class and instance (samples/<scene>/dense.npz)
     rig: str = "paper"  # camera layout (dcap_jax.stt4at.rig.RIGS): the paper's six, or "mirror" (eight)
+    # Every train-split scene's town repainted (towns.randomize_appearance); val and test scenes
+    # keep their town's look, byte for byte the export without it.
+    randomize_appearance: bool = False
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -435,9 +439,33 @@ def _worker_init(compile_cache: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
-def _build_town(name: str, seed: int, i: int, scenario: scenarios.Scenario) -> towns.Town:
-    """Scene ``i``'s town around its maneuver's path (in a worker), NumPy leaves."""
-    return _numpy(towns.build_town(name, _scene_keys(seed, i)["town"], scenarios.reference_path(scenario)))
+def _build_town(name: str, seed: int, i: int, scenario: scenarios.Scenario, repaint: bool = False) -> towns.Town:
+    """Scene ``i``'s town around its maneuver's path (in a worker), NumPy leaves; with ``repaint``
+    its look drawn afresh (:func:`towns.randomize_appearance`)."""
+    key = _scene_keys(seed, i)["town"]
+    town = _numpy(towns.build_town(name, key, scenarios.reference_path(scenario)))
+    # A key of its own (not a new _scene_keys name, which would reshuffle every scene's draws).
+    return towns.randomize_appearance(town, jax.random.fold_in(key, 0xA99E)) if repaint else town
+
+
+def _strata(cfg: DatasetConfig, sc: scenarios.Scenario) -> dict[str, str] | None:
+    """Scene name -> stratum (maneuver and turn direction) of a stratified split, else None."""
+    if cfg.split != "stratified":
+        return None
+    return {scene_name(i): f"{scenarios.MANEUVERS[int(m)]}/{int(d):+d}"
+            for i, (m, d) in enumerate(zip(np.asarray(sc.maneuver), np.asarray(sc.direction)))}
+
+
+def planned_splits(cfg: DatasetConfig) -> dict[str, list[str]]:
+    """The ``splits.json`` that generating ``cfg`` writes (split key -> scene names), known before
+    any scene is rendered: it depends on the plan alone (towns, maneuvers, directions, seed)."""
+    sc, town_of, _, _ = _plan(cfg)
+    return _splits(cfg, sc, town_of)
+
+
+def _splits(cfg: DatasetConfig, sc: scenarios.Scenario, town_of: list[str]) -> dict[str, list[str]]:
+    return export.make_benchmark_splits({scene_name(i): t for i, t in enumerate(town_of)}, test_towns(cfg),
+                                        cfg.seed, strata=_strata(cfg, sc))
 
 
 def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
@@ -451,9 +479,10 @@ def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
 def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compile_cache: str | None) -> dict[str, int]:
     config_path = os.path.join(out, "generator_config.json")
     cfg_json = dataclasses.asdict(cfg) | {"generator_version": GENERATOR_VERSION}
-    if not cfg.dense:
-        # Recorded only when on: exports made before the flag existed keep resuming.
-        del cfg_json["dense"]
+    for flag in ("dense", "randomize_appearance"):
+        if not getattr(cfg, flag):
+            # Recorded only when on: exports made before the flag existed keep resuming.
+            del cfg_json[flag]
     if os.path.isfile(config_path):
         with open(config_path) as f:
             # Folders written before the rig field existed hold the paper's rig.
@@ -485,7 +514,9 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
         try:
             # Every town is needed for the slot layout; the workers build them while the first
             # rollout compiles here.
-            town_jobs = [pool.submit(_build_town, town_of[i], cfg.seed, i, _numpy(_take(sc, i)))
+            repaint = set(_splits(cfg, sc, town_of)[export.SPLIT_KEYS["train"]]) if cfg.randomize_appearance else set()
+            town_jobs = [pool.submit(_build_town, town_of[i], cfg.seed, i, _numpy(_take(sc, i)),
+                                     scene_name(i) in repaint)
                          for i in (range(cfg.scenes) if todo else ())]
             town_list, slots = None, None
             for tt, idx in _rollout_chunks(cfg, trailer_of):
@@ -518,11 +549,7 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
     bar.close()
     manifest = {"maneuvers": list(scenarios.MANEUVERS), "generator": cfg_json, "towns": list(cfg.towns),
                 "trailer_types": list(cfg.trailer_types)}
-    strata = None
-    if cfg.split == "stratified":
-        strata = {scene_name(i): f"{scenarios.MANEUVERS[int(m)]}/{int(d):+d}"
-                  for i, (m, d) in enumerate(zip(np.asarray(sc.maneuver), np.asarray(sc.direction)))}
-    return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest, strata=strata,
+    return export.finalize(out, cfg.version, split_seed=cfg.seed, manifest=manifest, strata=_strata(cfg, sc),
                            test_towns=test_towns(cfg))
 
 
@@ -708,8 +735,9 @@ def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
         over["test_towns"] = args.test_towns
     if args.trailer_types:
         over["trailer_types"] = tuple(args.trailer_types.split(","))
-    if getattr(args, "dense", False):
-        over["dense"] = True
+    for flag in ("dense", "randomize_appearance"):
+        if getattr(args, flag, False):
+            over[flag] = True
     return dataclasses.replace(cfg, **over)
 
 
@@ -751,6 +779,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="towns held out for the test split (default: the preset's, 2; fewer with --towns)")
     p.add_argument("--dense", action="store_true",
                    help="also write per-pixel depth, class and instance per scene (samples/<scene>/dense.npz)")
+    p.add_argument("--randomize-appearance", dest="randomize_appearance", action="store_true",
+                   help="repaint every train-split scene's town (textures and colours of ground, roads, "
+                        "sidewalks, facades; docs/dataset.md); val and test scenes are unchanged")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="scene-writing worker processes (default: the CPU count; the output does not depend on it)")
     p.add_argument("--compile-cache", dest="compile_cache",

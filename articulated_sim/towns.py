@@ -909,3 +909,53 @@ def rasterize_map(town: Town, resolution: float = 0.2) -> SemanticMap:
         inside = _points_in_rects(np.stack([gx.ravel(), gy.ravel()], -1), rect[None]).reshape(gx.shape)
         layers[lay[i], H - r1 : H - r0, c0:c1] |= inside[::-1]
     return SemanticMap(layers=layers, origin=(x0, y0), resolution=float(resolution))
+
+
+# Appearance randomization: what a town's surfaces look like, drawn per scene (domain randomization)
+
+APPEARANCE_SEGS: tuple[str, ...] = ("ground", "road", "sidewalk", "building")
+"""The surfaces :func:`randomize_appearance` repaints; markings, poles, vegetation and agents keep
+their look."""
+
+# Per surface: the textures drawn from (uniformly) and the HSV ranges of the base colour. Wide,
+# generic ranges over what the renderer offers, not any preset's values: the test towns' looks are
+# not copied into training, only the variety that makes a town's palette and texture no label.
+_APPEARANCE = {
+    "ground": ((Texture.PLAIN, Texture.GRASS, Texture.ASPHALT), (0.0, 1.0), (0.0, 0.5), (0.25, 0.7)),
+    "road": ((Texture.PLAIN, Texture.ASPHALT), (0.0, 1.0), (0.0, 0.08), (0.2, 0.6)),
+    "sidewalk": ((Texture.PLAIN, Texture.TILES), (0.0, 1.0), (0.0, 0.15), (0.4, 0.8)),
+    "building": ((Texture.FACADE,), (0.0, 1.0), (0.0, 0.6), (0.2, 0.9)),
+}
+
+
+def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(N,)`` hue, saturation, value in [0, 1] -> ``(N, 3)`` RGB in [0, 1]."""
+    k = np.mod(np.stack([5.0 + 6.0 * h, 3.0 + 6.0 * h, 1.0 + 6.0 * h], -1), 6.0)
+    return v[:, None] - (v * s)[:, None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+
+
+def randomize_appearance(town: Town, key: jax.Array) -> Town:
+    """``town`` with the look of its ground, roads, sidewalks and building facades drawn afresh.
+
+    Per surface class of :data:`APPEARANCE_SEGS`, one texture (plain, or the class's procedural
+    ones) and one base colour for the whole town; each building its own colour. Geometry, classes,
+    instances and everything else are unchanged, so the scene's layout, agents, LiDAR and labels
+    are those of the town as built; only its camera images change. Padding slots stay padding.
+    Deterministic in ``key``. NumPy leaves, as :func:`build_town` returns.
+    """
+    rng = np.random.default_rng(_seed_of(key))
+    g = town.geoms
+    seg = np.asarray(g.seg)
+    rgba = np.array(g.rgba, np.float32)
+    texture = np.array(g.texture, np.int32)
+    live = rgba[:, 3] > 0
+    for name in APPEARANCE_SEGS:
+        textures, *ranges = _APPEARANCE[name]
+        sel = live & (seg == SEG_ID[name])
+        # One draw per class, then per geom for buildings: a town's blocks differ, its roads do not.
+        n = int(sel.sum()) if name == "building" else 1
+        h, s, v = (rng.uniform(lo, hi, n) for lo, hi in ranges)
+        rgb = _hsv_to_rgb(h, s, v)
+        texture[sel] = int(textures[rng.integers(len(textures))])
+        rgba[sel, :3] = rgb if name == "building" else rgb[0]
+    return town.replace(geoms=g.replace(rgba=rgba, texture=texture))

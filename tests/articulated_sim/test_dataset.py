@@ -263,3 +263,20 @@ def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
     gi = reader.load_tables(one)["gnss_imu"]
     assert all(("wheel_speed" in r) == (r["unit"] == "tractor") for r in gi)
     assert not os.path.exists(os.path.join(one, ".incomplete"))
+
+    # --randomize-appearance repaints the train scenes' towns only (the split is known up front):
+    # val and test scenes and every table are the same bytes, train scenes' images are not.
+    painted = str(tmp_path / "painted")
+    dataset.generate(dataclasses.replace(cfg, randomize_appearance=True), painted, progress=False, workers=2,
+                     compile_cache=cache)
+    splits = reader.read_splits(one)
+    assert dataset.planned_splits(cfg) == splits
+    c = tree_digests(painted)
+    assert set(c) == set(a)
+    # The two manifests record the flag; every other file that differs is a train scene's image.
+    differ = {p for p in a if a[p] != c[p]} - {"generator_config.json", "dataset.json"}
+    train = data.split_scenes(one, "train")
+    assert train and {p.split(os.sep)[1] for p in differ} == set(train)
+    assert all(p.startswith("samples") and "CAM_" in p and p.endswith(".jpg") for p in differ)
+    assert json.load(open(os.path.join(painted, "generator_config.json")))["randomize_appearance"] is True
+    assert "randomize_appearance" not in json.load(open(os.path.join(one, "generator_config.json")))

@@ -217,3 +217,36 @@ def test_sidewalks_that_overflow_the_geom_budget_are_dropped():
     lanes = town.lanes
     # The path road's sidewalks come first, so pedestrians still walk beside the truck.
     assert np.any(np.asarray(lanes.valid & lanes.on_path) & (np.asarray(lanes.kind) == towns.LANE_SIDEWALK))
+
+
+def test_randomize_appearance_repaints_surfaces_and_keeps_the_layout(built):
+    town = built[("Town02", "uturn")]
+    a = towns.randomize_appearance(town, jax.random.key(1))
+    b = towns.randomize_appearance(town, jax.random.key(1))
+    c = towns.randomize_appearance(town, jax.random.key(2))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    g0, g1, g2 = town.geoms, a.geoms, c.geoms
+    for field in ("type", "size", "pos", "mat", "seg", "instance"):
+        np.testing.assert_array_equal(np.asarray(getattr(g1, field)), np.asarray(getattr(g0, field)), err_msg=field)
+    np.testing.assert_array_equal(np.asarray(g1.rgba)[:, 3], np.asarray(g0.rgba)[:, 3])  # padding stays padding
+    seg, live = np.asarray(g0.seg), np.asarray(g0.rgba)[:, 3] > 0
+    painted = live & np.isin(seg, [SEG_ID[s] for s in towns.APPEARANCE_SEGS])
+    # Everything else keeps its look; the surfaces get new colours, in range, and a texture their class offers.
+    np.testing.assert_array_equal(np.asarray(g1.rgba)[~painted], np.asarray(g0.rgba)[~painted])
+    np.testing.assert_array_equal(np.asarray(g1.texture)[~painted], np.asarray(g0.texture)[~painted])
+    rgb1, rgb2 = np.asarray(g1.rgba)[painted, :3], np.asarray(g2.rgba)[painted, :3]
+    assert np.all((rgb1 >= 0) & (rgb1 <= 1)) and not np.allclose(rgb1, np.asarray(g0.rgba)[painted, :3])
+    assert not np.allclose(rgb1, rgb2)
+    for name in ("ground", "road", "building"):
+        sel = live & (seg == SEG_ID[name])
+        assert sel.any(), name
+        assert set(np.asarray(g1.texture)[sel].tolist()) <= {int(t) for t in towns._APPEARANCE[name][0]}, name
+    road = live & (seg == SEG_ID["road"])
+    assert len(np.unique(np.asarray(g1.rgba)[road, :3], axis=0)) == 1  # one road colour per town
+    buildings = live & (seg == SEG_ID["building"])
+    assert len(np.unique(np.asarray(g1.rgba)[buildings, :3], axis=0)) == buildings.sum()  # each block its own
+    # Over keys the road texture takes both of its kinds: the plain (texture-poor) one is in training.
+    kinds = {int(np.asarray(towns.randomize_appearance(town, jax.random.key(k)).geoms.texture)[road][0])
+             for k in range(12)}
+    assert kinds == {int(Texture.PLAIN), int(Texture.ASPHALT)}

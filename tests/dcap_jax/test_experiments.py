@@ -6,6 +6,7 @@ readings of both units) is shared by every test.
 
 import dataclasses
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +17,7 @@ from articulated_sim import gnss
 from articulated_sim.nuscenes import export, synthetic
 from dcap_jax import metrics
 from dcap_jax.baselines import hitch, runner
+from dcap_jax.stt4at import reader
 
 NUM_SCENES, NUM_FRAMES = 5, 24
 
@@ -153,6 +155,23 @@ def test_fitted_values_read_training_scenes_only(tmp_path):
         resplit.resplit(root, ["TownA"], view)
     assert not os.path.exists(tmp_path / "v2") and sorted(data.split_scenes(view, "train")) == ["scene-0001",
                                                                                              "scene-0003"]
+    # --val-from: the val scenes' files from another export of the same scenes (e.g. the one whose
+    # training towns were not repainted); a root holding other tables is refused by name.
+    other = str(tmp_path / "other")
+    shutil.copytree(root, other, symlinks=True)
+    mixed = str(tmp_path / "mixed")
+    resplit.resplit(root, ["TownB"], mixed, val_from=other)
+    for scene in os.listdir(os.path.join(root, "samples")):
+        src = other if scene in ("scene-0002", "scene-0004") else root
+        assert os.path.realpath(os.path.join(mixed, "samples", scene)) == os.path.realpath(
+            os.path.join(src, "samples", scene)), scene
+    assert [sc.name for sc in runner.load_split(mixed, "val").scenes] == ["scene-0002", "scene-0004"]
+    version = reader.find_version(other)
+    with open(os.path.join(other, version, "scene.json"), "a") as f:
+        f.write(" ")
+    with pytest.raises(ValueError, match="scene.json differs"):
+        resplit.resplit(root, ["TownB"], str(tmp_path / "v3"), val_from=other)
+    assert not os.path.exists(tmp_path / "v3")
 
     def fitted():
         geo = {s: np.concatenate([np.ravel(np.asarray(v))
@@ -170,7 +189,6 @@ def test_fitted_values_read_training_scenes_only(tmp_path):
     np.testing.assert_allclose(static1, static0, atol=1e-12)
     assert np.abs(all1 - all0).max() > 0.1  # the control: a calibration on every scene moved
     # Control for the geometry: the pivot fitted on the perturbed test scene itself moved by 2 m.
-    from dcap_jax.stt4at import reader
 
     tables, index = reader.load_tables(root, check=False), reader.load_frame_index(root, check=False)
     rows = index.frames_of(["scene-0000"])
@@ -230,7 +248,6 @@ def test_odometry_ego_motion_is_the_noisy_counterpart_of_the_poses(export_root):
     the true ego-pose differences within the odometry's noise, is zero at each scene's start, and
     reaches the samples (CTA input and kinematic prior) when asked for."""
     from dcap_jax import data
-    from dcap_jax.stt4at import reader
 
     root, _ = export_root
     index = reader.load_frame_index(root, check=False)
@@ -556,7 +573,6 @@ def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypat
 
 def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export_root, monkeypatch):
     from dcap_jax import calibrator, configs, truck_inputs
-    from dcap_jax.stt4at import reader
 
     root, _ = export_root
     index = reader.load_frame_index(root)
