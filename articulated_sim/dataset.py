@@ -9,6 +9,7 @@ CLI::
     python -m articulated_sim.dataset --out data/default_dense --dense    # + depth/class/instance (make pretrain)
     python -m articulated_sim.dataset --rig mirror --out data/default_mirror  # 8 cameras: + 2 mirror cameras
     python -m articulated_sim.dataset --out data/default_ar --randomize-appearance  # training towns repainted
+    python -m articulated_sim.dataset --out data/default_ar50 --randomize-appearance 0.5  # half of them
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
@@ -104,9 +105,9 @@ class DatasetConfig:
     test_towns: int = 2  # towns held out for the test split (their scenes are test, never train/val)
     dense: bool = False  # also write per-pixel depth, class and instance (samples/<scene>/dense.npz)
     rig: str = "paper"  # camera layout (dcap_jax.stt4at.rig.RIGS): the paper's six, or "mirror" (eight)
-    # Every train-split scene's town repainted (towns.randomize_appearance); val and test scenes
-    # keep their town's look, byte for byte the export without it.
-    randomize_appearance: bool = False
+    # The share of the train-split scenes whose town is repainted (towns.randomize_appearance;
+    # repainted_scenes); val and test scenes keep their town's look, byte for byte the export without it.
+    randomize_appearance: float = 0.0
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -140,6 +141,9 @@ class DatasetConfig:
             raise ValueError(f"split must be 'random' or 'stratified', got {self.split!r}")
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
+        if not 0.0 <= self.randomize_appearance <= 1.0:
+            raise ValueError(f"randomize_appearance is a share of the training scenes in [0, 1], "
+                             f"got {self.randomize_appearance!r}")
         if not (isinstance(self.test_towns, int) and 0 <= self.test_towns < len(set(self.towns))):
             raise ValueError(f"test_towns={self.test_towns!r} must hold out fewer than the {len(set(self.towns))} "
                              "towns (0: no test split)")
@@ -468,6 +472,14 @@ def _splits(cfg: DatasetConfig, sc: scenarios.Scenario, town_of: list[str]) -> d
                                         cfg.seed, strata=_strata(cfg, sc))
 
 
+def repainted_scenes(cfg: DatasetConfig, splits: dict[str, list[str]] | None = None) -> list[str]:
+    """The train-split scenes whose towns ``cfg.randomize_appearance`` repaints: that share of them
+    (rounded), drawn with the seed (sorted names). ``splits``: :func:`planned_splits`, if at hand."""
+    train = sorted((splits or planned_splits(cfg))[export.SPLIT_KEYS["train"]])
+    n = int(round(cfg.randomize_appearance * len(train)))
+    return sorted(train[i] for i in np.random.default_rng([cfg.seed, 0xA99E]).permutation(len(train))[:n])
+
+
 def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
     try:
         future.result()
@@ -514,7 +526,7 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
         try:
             # Every town is needed for the slot layout; the workers build them while the first
             # rollout compiles here.
-            repaint = set(_splits(cfg, sc, town_of)[export.SPLIT_KEYS["train"]]) if cfg.randomize_appearance else set()
+            repaint = set(repainted_scenes(cfg, _splits(cfg, sc, town_of)))
             town_jobs = [pool.submit(_build_town, town_of[i], cfg.seed, i, _numpy(_take(sc, i)),
                                      scene_name(i) in repaint)
                          for i in (range(cfg.scenes) if todo else ())]
@@ -735,9 +747,10 @@ def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
         over["test_towns"] = args.test_towns
     if args.trailer_types:
         over["trailer_types"] = tuple(args.trailer_types.split(","))
-    for flag in ("dense", "randomize_appearance"):
-        if getattr(args, flag, False):
-            over[flag] = True
+    if getattr(args, "dense", False):
+        over["dense"] = True
+    if getattr(args, "randomize_appearance", None) is not None:
+        over["randomize_appearance"] = args.randomize_appearance
     return dataclasses.replace(cfg, **over)
 
 
@@ -779,9 +792,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="towns held out for the test split (default: the preset's, 2; fewer with --towns)")
     p.add_argument("--dense", action="store_true",
                    help="also write per-pixel depth, class and instance per scene (samples/<scene>/dense.npz)")
-    p.add_argument("--randomize-appearance", dest="randomize_appearance", action="store_true",
-                   help="repaint every train-split scene's town (textures and colours of ground, roads, "
-                        "sidewalks, facades; docs/dataset.md); val and test scenes are unchanged")
+    p.add_argument("--randomize-appearance", dest="randomize_appearance", type=float, nargs="?", const=1.0,
+                   metavar="SHARE",
+                   help="repaint the towns of this share of the train-split scenes (default 1: all; textures "
+                        "and colours of ground, roads, sidewalks, facades; docs/dataset.md); val and test "
+                        "scenes are unchanged")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="scene-writing worker processes (default: the CPU count; the output does not depend on it)")
     p.add_argument("--compile-cache", dest="compile_cache",

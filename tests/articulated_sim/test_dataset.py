@@ -92,6 +92,17 @@ def test_town_plan_round_robin_without_test_towns():
         dataclasses.replace(cfg, towns=("Town01", "Town02"), test_towns=2).validate()
 
 
+def test_repainted_scenes_are_a_share_of_the_training_split():
+    cfg = dataset.PRESETS["default"]
+    train = dataset.planned_splits(cfg)[rig.SPLIT_KEYS["train"]]
+    share = {p: dataset.repainted_scenes(dataclasses.replace(cfg, randomize_appearance=p)) for p in (0.0, 0.5, 1.0)}
+    assert share[0.0] == [] and share[1.0] == sorted(train)
+    assert len(share[0.5]) == round(0.5 * len(train)) and set(share[0.5]) < set(train)
+    assert share[0.5] == dataset.repainted_scenes(dataclasses.replace(cfg, randomize_appearance=0.5))
+    with pytest.raises(ValueError, match="randomize_appearance"):
+        dataclasses.replace(cfg, randomize_appearance=1.5).validate()
+
+
 def test_stratified_split_fraction_and_singletons():
     strata = {f"s{i:02d}": ("a" if i < 10 else "b" if i < 13 else "c") for i in range(14)}
     splits = export.make_stratified_splits(strata, seed=1)
@@ -267,7 +278,7 @@ def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
     # --randomize-appearance repaints the train scenes' towns only (the split is known up front):
     # val and test scenes and every table are the same bytes, train scenes' images are not.
     painted = str(tmp_path / "painted")
-    dataset.generate(dataclasses.replace(cfg, randomize_appearance=True), painted, progress=False, workers=2,
+    dataset.generate(dataclasses.replace(cfg, randomize_appearance=1.0), painted, progress=False, workers=2,
                      compile_cache=cache)
     splits = reader.read_splits(one)
     assert dataset.planned_splits(cfg) == splits
@@ -278,5 +289,5 @@ def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
     train = data.split_scenes(one, "train")
     assert train and {p.split(os.sep)[1] for p in differ} == set(train)
     assert all(p.startswith("samples") and "CAM_" in p and p.endswith(".jpg") for p in differ)
-    assert json.load(open(os.path.join(painted, "generator_config.json")))["randomize_appearance"] is True
+    assert json.load(open(os.path.join(painted, "generator_config.json")))["randomize_appearance"] == 1.0
     assert "randomize_appearance" not in json.load(open(os.path.join(one, "generator_config.json")))
