@@ -108,6 +108,7 @@ class DatasetConfig:
     # The share of the train-split scenes whose town is repainted (towns.randomize_appearance;
     # repainted_scenes); val and test scenes keep their town's look, byte for byte the export without it.
     randomize_appearance: float = 0.0
+    repaint_textures: bool = True  # False: repainted surfaces keep their textures, only colours are drawn
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -144,6 +145,8 @@ class DatasetConfig:
         if not 0.0 <= self.randomize_appearance <= 1.0:
             raise ValueError(f"randomize_appearance is a share of the training scenes in [0, 1], "
                              f"got {self.randomize_appearance!r}")
+        if not self.repaint_textures and not self.randomize_appearance:
+            raise ValueError("repaint_textures=False (--keep-textures) only applies with randomize_appearance > 0")
         if not (isinstance(self.test_towns, int) and 0 <= self.test_towns < len(set(self.towns))):
             raise ValueError(f"test_towns={self.test_towns!r} must hold out fewer than the {len(set(self.towns))} "
                              "towns (0: no test split)")
@@ -443,13 +446,14 @@ def _worker_init(compile_cache: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
-def _build_town(name: str, seed: int, i: int, scenario: scenarios.Scenario, repaint: bool = False) -> towns.Town:
+def _build_town(name: str, seed: int, i: int, scenario: scenarios.Scenario, repaint: bool = False,
+                textures: bool = True) -> towns.Town:
     """Scene ``i``'s town around its maneuver's path (in a worker), NumPy leaves; with ``repaint``
-    its look drawn afresh (:func:`towns.randomize_appearance`)."""
+    its look drawn afresh (:func:`towns.randomize_appearance` with ``textures``)."""
     key = _scene_keys(seed, i)["town"]
     town = _numpy(towns.build_town(name, key, scenarios.reference_path(scenario)))
     # A key of its own (not a new _scene_keys name, which would reshuffle every scene's draws).
-    return towns.randomize_appearance(town, jax.random.fold_in(key, 0xA99E)) if repaint else town
+    return towns.randomize_appearance(town, jax.random.fold_in(key, 0xA99E), textures) if repaint else town
 
 
 def _strata(cfg: DatasetConfig, sc: scenarios.Scenario) -> dict[str, str] | None:
@@ -495,6 +499,8 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
         if not getattr(cfg, flag):
             # Recorded only when on: exports made before the flag existed keep resuming.
             del cfg_json[flag]
+    if cfg.repaint_textures:
+        del cfg_json["repaint_textures"]  # likewise, recorded only when off
     if os.path.isfile(config_path):
         with open(config_path) as f:
             # Folders written before the rig field existed hold the paper's rig.
@@ -528,7 +534,7 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
             # rollout compiles here.
             repaint = set(repainted_scenes(cfg, _splits(cfg, sc, town_of)))
             town_jobs = [pool.submit(_build_town, town_of[i], cfg.seed, i, _numpy(_take(sc, i)),
-                                     scene_name(i) in repaint)
+                                     scene_name(i) in repaint, cfg.repaint_textures)
                          for i in (range(cfg.scenes) if todo else ())]
             town_list, slots = None, None
             for tt, idx in _rollout_chunks(cfg, trailer_of):
@@ -751,6 +757,8 @@ def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
         over["dense"] = True
     if getattr(args, "randomize_appearance", None) is not None:
         over["randomize_appearance"] = args.randomize_appearance
+    if getattr(args, "keep_textures", False):
+        over["repaint_textures"] = False
     return dataclasses.replace(cfg, **over)
 
 
@@ -797,6 +805,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="repaint the towns of this share of the train-split scenes (default 1: all; textures "
                         "and colours of ground, roads, sidewalks, facades; docs/dataset.md); val and test "
                         "scenes are unchanged")
+    p.add_argument("--keep-textures", dest="keep_textures", action="store_true",
+                   help="with --randomize-appearance: repainted surfaces keep their own textures, only their "
+                        "colours are drawn")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="scene-writing worker processes (default: the CPU count; the output does not depend on it)")
     p.add_argument("--compile-cache", dest="compile_cache",

@@ -934,11 +934,12 @@ def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v[:, None] - (v * s)[:, None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
 
 
-def randomize_appearance(town: Town, key: jax.Array) -> Town:
+def randomize_appearance(town: Town, key: jax.Array, textures: bool = True) -> Town:
     """``town`` with the look of its ground, roads, sidewalks and building facades drawn afresh.
 
     Per surface class of :data:`APPEARANCE_SEGS`, one texture (plain, or the class's procedural
-    ones) and one base colour for the whole town; each building its own colour. Geometry, classes,
+    ones; with ``textures=False`` each surface keeps its own) and one base colour for the whole
+    town; each building its own colour. Geometry, classes,
     instances and everything else are unchanged, so the scene's layout, agents, LiDAR and labels
     are those of the town as built; only its camera images change. Padding slots stay padding.
     Deterministic in ``key``. NumPy leaves, as :func:`build_town` returns.
@@ -950,12 +951,15 @@ def randomize_appearance(town: Town, key: jax.Array) -> Town:
     texture = np.array(g.texture, np.int32)
     live = rgba[:, 3] > 0
     for name in APPEARANCE_SEGS:
-        textures, *ranges = _APPEARANCE[name]
+        kinds, *ranges = _APPEARANCE[name]
         sel = live & (seg == SEG_ID[name])
         # One draw per class, then per geom for buildings: a town's blocks differ, its roads do not.
         n = int(sel.sum()) if name == "building" else 1
         h, s, v = (rng.uniform(lo, hi, n) for lo, hi in ranges)
         rgb = _hsv_to_rgb(h, s, v)
-        texture[sel] = int(textures[rng.integers(len(textures))])
+        # Drawn either way, so a town gets the same colours with or without its textures kept.
+        kind = int(kinds[rng.integers(len(kinds))])
+        if textures:
+            texture[sel] = kind
         rgba[sel, :3] = rgb if name == "building" else rgb[0]
     return town.replace(geoms=g.replace(rgba=rgba, texture=texture))

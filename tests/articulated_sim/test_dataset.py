@@ -101,6 +101,9 @@ def test_repainted_scenes_are_a_share_of_the_training_split():
     assert share[0.5] == dataset.repainted_scenes(dataclasses.replace(cfg, randomize_appearance=0.5))
     with pytest.raises(ValueError, match="randomize_appearance"):
         dataclasses.replace(cfg, randomize_appearance=1.5).validate()
+    with pytest.raises(ValueError, match="keep-textures"):
+        dataclasses.replace(cfg, repaint_textures=False).validate()
+    dataclasses.replace(cfg, randomize_appearance=1.0, repaint_textures=False).validate()
 
 
 def test_stratified_split_fraction_and_singletons():

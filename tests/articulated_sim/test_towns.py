@@ -250,3 +250,13 @@ def test_randomize_appearance_repaints_surfaces_and_keeps_the_layout(built):
     kinds = {int(np.asarray(towns.randomize_appearance(town, jax.random.key(k)).geoms.texture)[road][0])
              for k in range(12)}
     assert kinds == {int(Texture.PLAIN), int(Texture.ASPHALT)}
+
+
+def test_randomize_appearance_can_keep_the_textures(built):
+    town = built[("Town01", "uturn")]
+    full = towns.randomize_appearance(town, jax.random.key(5))
+    colours = towns.randomize_appearance(town, jax.random.key(5), textures=False)
+    np.testing.assert_array_equal(np.asarray(colours.geoms.texture), np.asarray(town.geoms.texture))
+    # The same colours as with the textures drawn: one draw order either way.
+    np.testing.assert_array_equal(np.asarray(colours.geoms.rgba), np.asarray(full.geoms.rgba))
+    assert not np.array_equal(np.asarray(colours.geoms.rgba), np.asarray(town.geoms.rgba))
