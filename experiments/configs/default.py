@@ -18,6 +18,13 @@ docstring says what each of its choices is and how it was chosen) with two chang
   on 2 cores) and kept in runs/trailer_vo; the streaming calibrator computes the same cue frame by
   frame (``load_calibrator(run, geometry=..., trailer_cue=runner.trailer_yaw_cue(export,
   trailer_type))``). Chosen on val (0.066 m against 0.237 m for the prior from zero, session 9).
+* ``data.root="data/default_colours"`` (session 12): the ``default`` preset generated with
+  ``--randomize-appearance --keep-textures``: every training scene's ground, roads, sidewalks and
+  facades get colours drawn from wide HSV ranges, their textures kept (towns.randomize_appearance);
+  val and test are the same bytes as data/default. Chosen on the three val splits by a rule
+  written before the runs: 0.0975 m on average against 0.1023, better on each (docs/results.md,
+  ``pose_val_repaint``). Repainting the textures too (plain surfaces in training) lost, mostly in
+  the U-turns: the textures carry what the network sees motion by, the colours are a town's label.
 * ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
   calibrator; the training loss is unchanged, so the network trains exactly as before). Where the
   cue puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
@@ -52,8 +59,14 @@ import dataclasses
 
 from experiments.configs import zero_start
 
+# The default preset with every training scene's colours drawn afresh, its textures kept; val and
+# test are the bytes of data/default (articulated_sim.dataset --randomize-appearance --keep-textures).
+DATA_ROOT = "data/default_colours"
+GENERATE_ARGS = ("--randomize-appearance", "--keep-textures")
+
 
 def get_config():
     cfg = zero_start.get_config()
     return dataclasses.replace(cfg, name="default", model={**cfg.model, "straight_prior": 0.05},
-                               data=dataclasses.replace(cfg.data, kinematic_start="trailer_vo"))
+                               data=dataclasses.replace(cfg.data, kinematic_start="trailer_vo", root=DATA_ROOT,
+                                                        generate_args=GENERATE_ARGS))

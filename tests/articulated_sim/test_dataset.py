@@ -226,6 +226,9 @@ def test_cli_overrides_and_refuses_a_changed_config(tmp_path):
     cfg = dataset._config_from_args(p)
     assert (cfg.scenes, cfg.frames, cfg.seed, cfg.towns) == (4, 16, 3, ("Town01", "Town02"))
     assert cfg.test_towns == 1  # two towns: one held out, one left for train and val
+    # make train's flags (experiments/configs/default.py): the training towns' colours, textures kept.
+    painted = dataset._config_from_args(argparse.Namespace(**vars(p), randomize_appearance=1.0, keep_textures=True))
+    assert (painted.randomize_appearance, painted.repaint_textures) == (1.0, False)
     out = tmp_path / "d"
     out.mkdir()
     (out / "generator_config.json").write_text(json.dumps(dataclasses.asdict(cfg) | {"generator_version": 0}))

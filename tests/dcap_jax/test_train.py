@@ -273,6 +273,9 @@ def test_experiment_configs_load_and_describe_themselves(name):
         assert (model_cfg.use_cca, model_cfg.use_cta) == ("cca" in flags, "cta" in flags)
     if name == "mirror":
         assert model_cfg.num_cams == 8 and cfg.data.generate_args == ("--rig", "mirror")
+    if name == "default":  # make train's export: the training towns' colours drawn, textures kept
+        assert cfg.data.generate_args == ("--randomize-appearance", "--keep-textures")
+        assert cfg.data.root == "data/default_colours"
     if name == "held_out_40ft":
         assert cfg.data.trailer_types == ("53ft", "48ft")
     # make train's default starts its prior from the trailer cameras; the configs whose rows were
