@@ -33,26 +33,26 @@ docstring says what each of its choices is and how it was chosen) with two chang
   out): 0.1023 m on average against 0.1091 without the rule, better on each
   (docs/results.md, ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md).
 
-Expected on the 2-core CPU (a fresh clone of 28a710c, 2026-12-24, nothing else heavy running: 13
-min 0 s in all with the venv build; data/default 4.7 min, the trailer cameras' increments and
-1,728 training steps 6.6 min, then the two evaluations), next to static calibration and the cue
+Expected on the 2-core CPU (a fresh clone of 3d508b9, 2026-12-24, nothing else heavy running: 12
+min 4 s in all with the venv build; data/default_colours 4.7 min, the trailer cameras' increments and
+1,728 training steps 5.8 min, then the two evaluations), next to static calibration and the cue
 alone (the row the prior starts from, without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
     | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.093 | 0.076 | 0.022 | 0.032 | 0.008 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.062 | 0.055 | 0.012 | 0.013 | 0.005 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.055 | 0.051 | 0.008 | 0.011 | 0.005 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
-    | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.148 | 0.132 | 0.020 | 0.033 | 0.011 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.161 | 0.148 | 0.019 | 0.040 | 0.013 |
+    | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.150 | 0.134 | 0.021 | 0.035 | 0.011 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.166 | 0.150 | 0.022 | 0.042 | 0.013 |
 
-On test dCAP is 9.2x better than static in ΔT and 8.4x in RRA (without the rule 7.8x / 5.9x,
-0.189 m / 0.018 rad; the vision issue asks 10x), under the paper's 0.45 m / 0.04 rad, still behind
-the cue alone: in the test towns' turns the image network's corrections cost too, which no val
-split shows (docs/results.md, ``pose_default_test_vo_no_images_diagnostic``). The prior from zero
-(zero_start) scores 0.550 m / 0.048 rad on test.
+On test dCAP is 8.9x better than static in ΔT and 8.4x in RRA (session 11's default on the towns
+as built: 0.161 m / 0.013 rad; the vision issue asks 10x), under the paper's 0.45 m / 0.04 rad,
+still behind the cue alone: in the test towns' turns the image network's corrections cost too,
+which no val split shows (docs/results.md, ``pose_default_test_vo_no_images_diagnostic``,
+``make_train_s12_test``). The prior from zero (zero_start) scores 0.550 m / 0.048 rad on test.
 """
 
 import dataclasses
