@@ -10,6 +10,7 @@ CLI::
     python -m articulated_sim.dataset --rig mirror --out data/default_mirror  # 8 cameras: + 2 mirror cameras
     python -m articulated_sim.dataset --out data/default_ar --randomize-appearance  # training towns repainted
     python -m articulated_sim.dataset --out data/default_ar50 --randomize-appearance 0.5  # half of them
+    python -m articulated_sim.dataset --out data/default_colours --randomize-appearance --keep-textures  # make train's
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
