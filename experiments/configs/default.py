@@ -22,9 +22,11 @@ docstring says what each of its choices is and how it was chosen) with two chang
   ``--randomize-appearance --keep-textures``: every training scene's ground, roads, sidewalks and
   facades get colours drawn from wide HSV ranges, their textures kept (towns.randomize_appearance);
   val and test are the same bytes as data/default. Chosen on the three val splits by a rule
-  written before the runs: 0.0975 m on average against 0.1023, better on each (docs/results.md,
-  ``pose_val_repaint``). Repainting the textures too (plain surfaces in training) lost, mostly in
-  the U-turns: the textures carry what the network sees motion by, the colours are a town's label.
+  written before the runs: 0.0975 m on average against 0.1023, better on each, one seed
+  (docs/results.md, ``pose_val_repaint``); a second seed ties on the default val (0.0627 against
+  0.0629, ``pose_val_colours_seeds``), so the gain is not established. Repainting the textures too
+  (plain surfaces in training) lost, mostly in the U-turns: the textures carry what the network
+  sees motion by.
 * ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
   calibrator; the training loss is unchanged, so the network trains exactly as before). Where the
   cue puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
