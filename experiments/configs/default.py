@@ -24,7 +24,8 @@ docstring says what each of its choices is and how it was chosen) with two chang
   val and test are the same bytes as data/default. Chosen on the three val splits by a rule
   written before the runs: 0.0975 m on average against 0.1023, better on each, one seed
   (docs/results.md, ``pose_val_repaint``); a second seed ties on the default val (0.0627 against
-  0.0629, ``pose_val_colours_seeds``), so the gain is not established. Repainting the textures too
+  0.0629) and with Town01 held out (0.0588 against 0.0583, ``pose_val_colours_seeds``), so the
+  gain is not established. Repainting the textures too
   (plain surfaces in training) lost, mostly in the U-turns: the textures carry what the network
   sees motion by.
 * ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
