@@ -62,12 +62,14 @@ def trailer_vo_beta(root: str, scene_names, scene_index: np.ndarray, frame_index
 
 
 def trailer_vo_poses(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray,
-                     train_split: str = "train", known_types: tuple[str, ...] = ()) -> np.ndarray:
+                     train_split: str = "train", known_types: tuple[str, ...] = (),
+                     beta: np.ndarray | None = None) -> np.ndarray:
     """``(N, 4, 4)``: the row ``runner.KINEMATICS_VO`` (:func:`trailer_vo_beta` through the lever
     arms measured on ``train_split``, of the nearest of ``known_types`` where given) on the frames
     ``(scene_index (N,), frame_index (N,))``: the articulation a ``data.kinematic_start="trailer_vo"``
-    run's prior starts from, on the frames it predicted."""
-    b = trailer_vo_beta(root, scene_names, scene_index, frame_index)
+    run's prior starts from, on the frames it predicted. ``beta (N,)``: that articulation, where the
+    caller already has it."""
+    b = trailer_vo_beta(root, scene_names, scene_index, frame_index) if beta is None else beta
     geoms = runner.workshop_geometry(root, train_split)
     if known_types:
         geoms = {t: g for t, g in geoms.items() if t in known_types}
@@ -174,15 +176,15 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     errors = {"Static Calibration": metrics.pose_errors(T_static_frames, pred["T_gt"])}
     if cfg.data.kinematic_start == "trailer_vo":
         # What the run's prior starts from, without the network: what dCAP adds is the difference.
+        beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"])
         T_cue = trailer_vo_poses(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"],
-                                 cfg.data.train_split, () if measured_geometry else known)
+                                 cfg.data.train_split, () if measured_geometry else known, beta)
         errors[runner.KINEMATICS_VO] = metrics.pose_errors(T_cue, pred["T_gt"])
     errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])
-    if gate_taus:
-        beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"])
+    if gate_taus:  # a trailer_vo run (checked above): beta and T_cue are at hand
         T_near, near = (members[1], ensemble[0]) if ensemble else (T_cue, "the cue")
         for tau in gate_taus:
             T_gate = gate_straight(pred["T_pred"], T_near, beta, tau)
