@@ -11,6 +11,7 @@ CLI::
     python -m articulated_sim.dataset --out data/default_ar --randomize-appearance  # training towns repainted
     python -m articulated_sim.dataset --out data/default_ar50 --randomize-appearance 0.5  # half of them
     python -m articulated_sim.dataset --out data/default_colours --randomize-appearance --keep-textures  # make train's
+    python -m articulated_sim.dataset --out data/default_colours_sv --randomize-appearance --keep-textures --repaint-val
     python -m articulated_sim.dataset stats data/mini                      # stats.md + stats.png
 
 Pipeline: the scenarios of every scene are sampled up front with the paper's maneuver shares
@@ -110,6 +111,10 @@ class DatasetConfig:
     # repainted_scenes); val and test scenes keep their town's look, byte for byte the export without it.
     randomize_appearance: float = 0.0
     repaint_textures: bool = True  # False: repainted surfaces keep their textures, only colours are drawn
+    # A stress validation split: every val scene's town repainted, textures drawn too (plain roads and
+    # ground among them), whatever the training repaint. What a look no training town has does to a
+    # method is then chosen on val, not found on test; train and test bytes stay those without it.
+    repaint_val: bool = False
 
     def validate(self) -> None:
         if not isinstance(self.scenes, int) or self.scenes < 1:
@@ -485,6 +490,18 @@ def repainted_scenes(cfg: DatasetConfig, splits: dict[str, list[str]] | None = N
     return sorted(train[i] for i in np.random.default_rng([cfg.seed, 0xA99E]).permutation(len(train))[:n])
 
 
+def repaint_plan(cfg: DatasetConfig, splits: dict[str, list[str]] | None = None) -> dict[str, bool]:
+    """Scene -> whether its textures are drawn too, for every scene whose town is repainted: the
+    training share of :func:`repainted_scenes` (``cfg.repaint_textures``) and, with
+    ``cfg.repaint_val``, every val scene (textures always: the stress split). ``splits``:
+    :func:`planned_splits`, if at hand."""
+    splits = splits or planned_splits(cfg)
+    plan = dict.fromkeys(repainted_scenes(cfg, splits), cfg.repaint_textures)
+    if cfg.repaint_val:
+        plan |= dict.fromkeys(splits[export.SPLIT_KEYS["val"]], True)
+    return plan
+
+
 def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
     try:
         future.result()
@@ -496,7 +513,7 @@ def _collect(future: concurrent.futures.Future, i: int, bar) -> None:
 def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compile_cache: str | None) -> dict[str, int]:
     config_path = os.path.join(out, "generator_config.json")
     cfg_json = dataclasses.asdict(cfg) | {"generator_version": GENERATOR_VERSION}
-    for flag in ("dense", "randomize_appearance"):
+    for flag in ("dense", "randomize_appearance", "repaint_val"):
         if not getattr(cfg, flag):
             # Recorded only when on: exports made before the flag existed keep resuming.
             del cfg_json[flag]
@@ -533,9 +550,9 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
         try:
             # Every town is needed for the slot layout; the workers build them while the first
             # rollout compiles here.
-            repaint = set(repainted_scenes(cfg, _splits(cfg, sc, town_of)))
+            repaint = repaint_plan(cfg, _splits(cfg, sc, town_of))
             town_jobs = [pool.submit(_build_town, town_of[i], cfg.seed, i, _numpy(_take(sc, i)),
-                                     scene_name(i) in repaint, cfg.repaint_textures)
+                                     scene_name(i) in repaint, repaint.get(scene_name(i), True))
                          for i in (range(cfg.scenes) if todo else ())]
             town_list, slots = None, None
             for tt, idx in _rollout_chunks(cfg, trailer_of):
@@ -760,6 +777,8 @@ def _config_from_args(args: argparse.Namespace) -> DatasetConfig:
         over["randomize_appearance"] = args.randomize_appearance
     if getattr(args, "keep_textures", False):
         over["repaint_textures"] = False
+    if getattr(args, "repaint_val", False):
+        over["repaint_val"] = True
     return dataclasses.replace(cfg, **over)
 
 
@@ -809,6 +828,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep-textures", dest="keep_textures", action="store_true",
                    help="with --randomize-appearance: repainted surfaces keep their own textures, only their "
                         "colours are drawn")
+    p.add_argument("--repaint-val", dest="repaint_val", action="store_true",
+                   help="a stress val split: every val scene's town repainted, textures and colours drawn "
+                        "(plain roads among them); train and test scenes as without it (docs/dataset.md)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="scene-writing worker processes (default: the CPU count; the output does not depend on it)")
     p.add_argument("--compile-cache", dest="compile_cache",

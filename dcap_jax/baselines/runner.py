@@ -655,16 +655,18 @@ _vo_jit = jax.jit(hitch.start_from_trailer_yaw, static_argnames=("dt", "grid"))
 _kinematics_jit = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
 
 
-def _vo_inputs(s: SceneData, per_camera: np.ndarray):
+def _vo_inputs(s: SceneData, per_camera: np.ndarray, combined: np.ndarray | None = None):
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    return f32(s.speed), f32(s.yaw_rate), f32(trailer_vo.trailer_yaw_increments(per_camera))
+    dyaw = trailer_vo.trailer_yaw_increments(per_camera) if combined is None else combined
+    return f32(s.speed), f32(s.yaw_rate), f32(dyaw)
 
 
 MIN_PRIOR_STD = 0.01  # rad
 MIN_MEAS_STD = 1e-4  # rad per frame
 
 
-def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVOFit:
+def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray],
+                   combined: dict[str, np.ndarray] | None = None) -> TrailerVOFit:
     """:class:`TrailerVOFit` from the training clips: the least-squares start share
     (:func:`fit_start_shrink`), the RMS of the true starts about it, a robust spread (1.4826 x the
     median absolute deviation) of the measured increments about those of the true start, each at
@@ -672,11 +674,14 @@ def fit_trailer_vo(train: Split, increments: dict[str, np.ndarray]) -> TrailerVO
     :func:`increment_std` (:func:`fit_increment_noise` on the same residuals). On data/default
     (2026-12-24): 0.69 mrad; floor 0.46 mrad, gain 0.5 on the cameras' range, which took val from
     0.102 to 0.093 m (paired bootstrap over its 13 clips -0.009 m, 90 % interval [-0.018, -0.001]).
+    ``combined``: ``{scene: (T - 1,)}`` the trailer's increments where another rule than the
+    cameras' median gives them (:func:`trailer_vo.rig_nonholonomic_yaw`); the spread stays the
+    cameras' range.
     """
     shrink = fit_start_shrink(train)
     prior_res, meas_res, ranges = [], [], []
     for s in train.scenes:
-        v, w, dyaw = _vo_inputs(s, increments[s.name])
+        v, w, dyaw = _vo_inputs(s, increments[s.name], None if combined is None else combined[s.name])
         prior_res.append(s.articulation[0] - float(hitch.steady_state_start(v[0], w[0], s.geometry, shrink)))
         beta = _kinematics_jit(v, w, s.geometry, dt=s.dt, beta0=jnp.float32(s.articulation[0]))
         meas_res.append(np.asarray(dyaw - hitch.trailer_yaw_change(w, beta, s.dt)))
@@ -776,8 +781,9 @@ def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE,
     return trailer_vo.TrailerYawCue(K, mounts[known], geoms[known], fit, dt=train.scenes[0].dt)
 
 
-def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit) -> np.ndarray:
-    v, w, dyaw = _vo_inputs(s, per_camera)
+def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit,
+                     combined: np.ndarray | None = None) -> np.ndarray:
+    v, w, dyaw = _vo_inputs(s, per_camera, combined)
     prior = hitch.steady_state_start(v[0], w[0], s.geometry, fit.shrink)
     beta, _ = _vo_jit(v, w, dyaw, s.geometry, prior, jnp.float32(fit.prior_std),
                       jnp.asarray(increment_std(per_camera, fit), jnp.float32), dt=s.dt)

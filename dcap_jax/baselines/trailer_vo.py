@@ -285,6 +285,44 @@ def nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, tr
     return (theta, n_in) if n_in >= cfg.min_matches else fail
 
 
+def rig_nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, travel: float,
+                         cfg: VOConfig = VOConfig()) -> tuple[float, int]:
+    """The yaw of :func:`nonholonomic_yaw` from every camera's matches at once: one body carries
+    the cameras rigidly, so one yaw (and the arc it fixes) must explain all of them. ``feats_*``:
+    per camera the :func:`keypoints` of view a and b (None where a camera has none); ``K (C, 3,
+    3)``, ``T_body_cam (C, 4, 4)``. The MSAC costs are summed with each camera's residuals in units
+    of its own threshold: a camera with few or noisy matches counts by its matches, not as one vote
+    of three as in the median of per-camera yaws. Returns the yaw and the inlier count
+    over all cameras (NaN and 0 when no camera matched).
+
+    Tried against the median of :func:`nonholonomic_yaw` per camera (``python -m
+    experiments.trailer_vo_pooled``, 2026-12-25): the increments' RMS error falls on three of the
+    four val splits, yet the cue's ΔT moves by 1 % or less: its error is in the start, not in the
+    increments. Not the default.
+    """
+    K, T_body_cam = np.asarray(K, np.float64), np.asarray(T_body_cam, np.float64)
+    terms = []
+    for c in range(len(K)):
+        if feats_a[c] is None or feats_b[c] is None:
+            continue
+        m = _matches(feats_a[c], feats_b[c], cfg, K[c])
+        if m is None:
+            continue
+        R = T_body_cam[c, :3, :3]
+        terms.append((_bearings(m[0], K[c], R), _bearings(m[1], K[c], R), T_body_cam[c, :3, 3],
+                      cfg.ransac_px / float(K[c][0, 0])))
+    if not terms:
+        return float("nan"), 0
+
+    def cost(theta):
+        return sum(np.minimum((_arc_residuals(fa, fb, theta, travel, o) / thr) ** 2, 1.0).sum(1)
+                   for fa, fb, o, thr in terms)
+
+    theta = _grid_yaw(cost, cfg.planar_max_yaw)
+    n_in = sum(int(np.sum(_arc_residuals(fa, fb, np.array([theta]), travel, o)[0] < thr)) for fa, fb, o, thr in terms)
+    return (theta, n_in) if n_in >= cfg.min_matches else (float("nan"), 0)
+
+
 def camera_yaw_increments(images: list[np.ndarray] | tuple, K: np.ndarray, T_body_cam: np.ndarray,
                           cfg: VOConfig = VOConfig(), travel: np.ndarray | None = None) -> np.ndarray:
     """Yaw of the body carrying a camera from each frame to the next: ``(T - 1,)`` rad, NaN where

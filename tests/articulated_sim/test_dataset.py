@@ -106,6 +106,20 @@ def test_repainted_scenes_are_a_share_of_the_training_split():
     dataclasses.replace(cfg, randomize_appearance=1.0, repaint_textures=False).validate()
 
 
+def test_repaint_plan_adds_every_val_scene_with_its_textures_for_the_stress_split():
+    cfg = dataclasses.replace(dataset.PRESETS["default"], randomize_appearance=0.5, repaint_textures=False)
+    splits = dataset.planned_splits(cfg)
+    val, test = splits[rig.SPLIT_KEYS["val"]], splits[rig.SPLIT_KEYS["test"]]
+    plain = dataset.repaint_plan(cfg)
+    assert plain == dict.fromkeys(dataset.repainted_scenes(cfg), False)
+    stress = dataset.repaint_plan(dataclasses.replace(cfg, repaint_val=True))
+    assert val and stress == plain | dict.fromkeys(val, True)
+    assert not set(stress) & set(test)
+    # The stress split needs no training repaint.
+    assert dataset.repaint_plan(dataclasses.replace(dataset.PRESETS["default"], repaint_val=True)) == dict.fromkeys(
+        val, True)
+
+
 def test_stratified_split_fraction_and_singletons():
     strata = {f"s{i:02d}": ("a" if i < 10 else "b" if i < 13 else "c") for i in range(14)}
     splits = export.make_stratified_splits(strata, seed=1)
@@ -229,6 +243,8 @@ def test_cli_overrides_and_refuses_a_changed_config(tmp_path):
     # make train's flags (experiments/configs/default.py): the training towns' colours, textures kept.
     painted = dataset._config_from_args(argparse.Namespace(**vars(p), randomize_appearance=1.0, keep_textures=True))
     assert (painted.randomize_appearance, painted.repaint_textures) == (1.0, False)
+    assert not painted.repaint_val
+    assert dataset._config_from_args(argparse.Namespace(**vars(p), repaint_val=True)).repaint_val
     out = tmp_path / "d"
     out.mkdir()
     (out / "generator_config.json").write_text(json.dumps(dataclasses.asdict(cfg) | {"generator_version": 0}))

@@ -101,6 +101,21 @@ def test_nonholonomic_yaw_recovers_the_yaw_of_a_trailer_on_its_arc(yaw, travel, 
         trailer_vo.relative_rotation(a, b, K, cfg)
 
 
+def test_rig_yaw_pools_the_cameras_of_one_body():
+    """Oracle: two cameras on either side of the trailer see its arc; pooled, their matches give
+    the trailer's yaw; one camera alone gives that camera's own yaw, and none gives NaN."""
+    yaw, travel = 0.02, 0.6
+    a0, b0, T0 = _arc_views(yaw, travel, np.array([-3.0, 1.0, 2.5]), ground=False, seed=1)
+    a1, b1, T1 = _arc_views(yaw, travel, np.array([-3.0, -1.0, 2.5]), ground=True, seed=2)
+    cfg = trailer_vo.VOConfig()
+    Ks, Ts = np.stack([K] * 2), np.stack([T0, T1])
+    theta, n = trailer_vo.rig_nonholonomic_yaw([a0, a1], [b0, b1], Ks, Ts, travel, cfg)
+    assert theta == pytest.approx(yaw, abs=5e-4) and n >= 2 * cfg.min_matches
+    theta1, _ = trailer_vo.rig_nonholonomic_yaw([a0, None], [b0, None], Ks, Ts, travel, cfg)
+    assert theta1 == pytest.approx(trailer_vo.nonholonomic_yaw(a0, b0, K, T0, travel, cfg)[0], abs=1e-9)
+    assert np.isnan(trailer_vo.rig_nonholonomic_yaw([None] * 2, [None] * 2, Ks, Ts, travel, cfg)[0])
+
+
 def test_arc_displacement_is_the_swung_lever_arm_plus_the_chord():
     o = np.array([-3.0, 1.0, 2.5])
     d = trailer_vo.arc_displacement(np.array([0.0, 0.1]), 0.5, o)
