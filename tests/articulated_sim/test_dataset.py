@@ -269,7 +269,12 @@ def test_one_generator_per_folder(tmp_path):
 
 @pytest.mark.slow
 def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
-    """End to end on a tiny config (about a minute, mostly compilation): 1 and 2 worker processes."""
+    """End to end on a tiny config (about a minute, mostly compilation): 1 worker process, and 2
+    with --randomize-appearance. Every file but the training scenes' images and the two manifests
+    must be the same bytes: the worker count changes nothing, and the repaint reaches the train
+    scenes' towns only (the split is known up front). One export serves both checks: a third took
+    a quarter of the suite's longest file (the training images are rendered by the same workers
+    as the val and test images compared here)."""
     from dcap_jax import data
     from dcap_jax.stt4at import reader
 
@@ -282,34 +287,26 @@ def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
     cache = jax.config.jax_compilation_cache_dir or str(tmp_path / "jax_cache")
     one, two = str(tmp_path / "w1"), str(tmp_path / "w2")
     dataset.generate(cfg, one, progress=False, workers=1, compile_cache=cache)
-    dataset.generate(cfg, two, progress=False, workers=2, compile_cache=cache)
+    dataset.generate(dataclasses.replace(cfg, randomize_appearance=1.0), two, progress=False, workers=2,
+                     compile_cache=cache)
     a, b = tree_digests(one), tree_digests(two)
-    assert a == b and len(a) > 3 * 3 * 7
+    assert set(a) == set(b) and len(a) > 3 * 3 * 7
+    differ = {p for p in a if a[p] != b[p]} - {"generator_config.json", "dataset.json"}
+    train, val, test = (data.split_scenes(one, s) for s in ("train", "val", "test"))
+    assert train and {p.split(os.sep)[1] for p in differ} == set(train)
+    assert all(p.startswith("samples") and "CAM_" in p and p.endswith(".jpg") for p in differ)
+    # What is compared includes images: those of the val and test scenes.
+    assert any(p.endswith(".jpg") and p.split(os.sep)[1] in val + test for p in a)
+    assert dataset.planned_splits(cfg) == reader.read_splits(one)
+    assert json.load(open(os.path.join(two, "generator_config.json")))["randomize_appearance"] == 1.0
+    assert "randomize_appearance" not in json.load(open(os.path.join(one, "generator_config.json")))
     # The test split is the held-out town's scenes; train and val never see it.
     held = dataset.test_towns(cfg)
     fi = reader.load_frame_index(one)
     town = dict(zip(fi.scene_names, [fi.town[fi.scene_index == k][0] for k in range(len(fi.scene_names))]))
-    test = data.split_scenes(one, "test")
     assert test and {town[n] for n in test} == set(held)
-    assert not {town[n] for n in data.split_scenes(one, "train") + data.split_scenes(one, "val")} & set(held)
+    assert not {town[n] for n in train + val} & set(held)
     # Wheel odometry is exported next to the tractor's gyro.
     gi = reader.load_tables(one)["gnss_imu"]
     assert all(("wheel_speed" in r) == (r["unit"] == "tractor") for r in gi)
     assert not os.path.exists(os.path.join(one, ".incomplete"))
-
-    # --randomize-appearance repaints the train scenes' towns only (the split is known up front):
-    # val and test scenes and every table are the same bytes, train scenes' images are not.
-    painted = str(tmp_path / "painted")
-    dataset.generate(dataclasses.replace(cfg, randomize_appearance=1.0), painted, progress=False, workers=2,
-                     compile_cache=cache)
-    splits = reader.read_splits(one)
-    assert dataset.planned_splits(cfg) == splits
-    c = tree_digests(painted)
-    assert set(c) == set(a)
-    # The two manifests record the flag; every other file that differs is a train scene's image.
-    differ = {p for p in a if a[p] != c[p]} - {"generator_config.json", "dataset.json"}
-    train = data.split_scenes(one, "train")
-    assert train and {p.split(os.sep)[1] for p in differ} == set(train)
-    assert all(p.startswith("samples") and "CAM_" in p and p.endswith(".jpg") for p in differ)
-    assert json.load(open(os.path.join(painted, "generator_config.json")))["randomize_appearance"] == 1.0
-    assert "randomize_appearance" not in json.load(open(os.path.join(one, "generator_config.json")))
