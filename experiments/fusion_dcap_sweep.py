@@ -5,7 +5,8 @@
 
 Per configuration (dCAP's error model white or a Gauss-Markov state, ``--dcap-error-fit``; its
 covariance grown by the frame's place in the clip or not, ``--dcap-frame-fit``; ``--dcap-skip``;
-``--dcap-inflation``; ``--vo-dcap-scale``; the increments' robust update ``--huber-trailer-yaw``),
+``--dcap-inflation``; ``--vo-dcap-scale``; the increments' robust update ``--huber-trailer-yaw``; dCAP's
+``--huber-dcap``),
 the rows of :func:`fusion_table.run_rows` on the clean split, with the inputs and the
 training-split fits of ``fusion_table`` (both fits from ``--train-dcap``, the training split's dCAP
 predictions). The test split is refused: this is the choice; test is scored once with
@@ -49,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vo-scale", default="1,1.4142,inf")
     p.add_argument("--huber", default="inf",
                    help="FusionNoise.huber_trailer_yaw values (the increments' robust update, sigma)")
+    p.add_argument("--huber-dcap", default="inf",
+                   help="FusionNoise.huber_dcap values (dCAP's robust update, sigma)")
     p.add_argument("--out", default="runs/fusion_v2/sweep")
     args = p.parse_args(argv)
     if args.split == "test":
@@ -69,12 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     grid = {"error": args.error.split(","), "frame_fit": [bool(int(x)) for x in args.frame_fit.split(",")],
             "skip": [int(x) for x in args.skip.split(",")], "inflation": [float(x) for x in args.inflation.split(",")],
             "vo_scale": [float(x) for x in args.vo_scale.split(",")],
-            "huber": [float(x) for x in args.huber.split(",")]}
+            "huber": [float(x) for x in args.huber.split(",")],
+            "huber_dcap": [float(x) for x in args.huber_dcap.split(",")]}
     gt = sp.T_front_rear
     results = []
     for c in configs(grid):
         nz = noise[(c["error"] == "gm", c["frame_fit"])].replace(trailer_yaw=vo[1].meas_std,
-                                                                 huber_trailer_yaw=c["huber"])
+                                                                 huber_trailer_yaw=c["huber"],
+                                                                 huber_dcap=c["huber_dcap"])
         pred, valid, diag = fusion_table.run_rows(sp, T_static, nz, dcap, cam_ok, c["inflation"], vo, c["skip"],
                                                   frame_scale if c["frame_fit"] else None, c["vo_scale"])
         summ = fusion_table.score(pred, valid, gt)

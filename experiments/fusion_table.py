@@ -438,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
                         "them there; dCAP's prior is built from them); choose it on the val split")
     p.add_argument("--huber-trailer-yaw", type=float, default=float("inf"),
                    help="FusionNoise.huber_trailer_yaw: the increments' robust (Huber) update, in sigma; inf: off")
+    p.add_argument("--huber-dcap", type=float, default=float("inf"),
+                   help="FusionNoise.huber_dcap: dCAP's robust (Huber) update, in sigma; inf: off (choose on val)")
     p.add_argument("--trailer-vo", nargs="?", const=runner.TRAILER_VO_CACHE, default=None,
                    help="fuse the trailer cameras' yaw increments (cache folder of runner.measure_trailer_vo, "
                         f"default {runner.TRAILER_VO_CACHE}); adds the trailer-camera rows")
@@ -448,7 +450,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     t0 = time.time()
     train = runner.load_split(args.data, "train")
-    noise = fusion.tune_from_split(train).replace(huber_trailer_yaw=args.huber_trailer_yaw)
+    noise = fusion.tune_from_split(train).replace(huber_trailer_yaw=args.huber_trailer_yaw,
+                                                  huber_dcap=args.huber_dcap)
     frame_scale = None
     if args.dcap_frame_fit:
         T_tr, cov_tr = load_dcap(args.dcap_frame_fit, train)
@@ -565,7 +568,8 @@ def record_rows(args: argparse.Namespace, results: dict) -> None:
     # The scenario list is part of the command only where it is not the default (all of them).
     skip = ("record", "table_id", "date") + (("scenarios",) if args.scenarios == ",".join(faults.SCENARIOS) else ())
     skip += (("vo_dcap_scale",) if args.vo_dcap_scale == 1.0 else ()) + (
-        ("huber_trailer_yaw",) if args.huber_trailer_yaw == float("inf") else ())
+        ("huber_trailer_yaw",) if args.huber_trailer_yaw == float("inf") else ()) + (
+        ("huber_dcap",) if args.huber_dcap == float("inf") else ())
     command = "python -m experiments.fusion_table " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in skip)
     sources = " and ".join(x for x, on in (("dCAP's predicted covariance", args.dcap),

@@ -148,6 +148,11 @@ class FusionNoise:
     # 3 tied the plain update on val with the start hypotheses below (0.085 m GNSS out) and lost on
     # the training split (0.127 against 0.124 m), so it stays off (experiments.fusion_vo_gate).
     huber_trailer_yaw: float = float("inf")
+    # The same robust update for dCAP's pose, in sigma of its innovation; inf: the plain update. A
+    # covariance fitted on val can be too small where dCAP meets towns it never saw: reports a few
+    # sigma off then move the state only as far as one at huber sigma would (docs/results.md,
+    # session 13).
+    huber_dcap: float = float("inf")
     # Articulation prior from the first odometry sample (fuse): share of clips that start at the
     # hitch model's steady-state articulation for their curvature, and their spread about it (rad);
     # the largest |steady state| at which any does (tune_from_split: 0.11 rad on data/default, where
@@ -556,7 +561,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
             (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap, noise.gate_trailer_yaw),
             hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
             Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt), with_loglik=True,
-            tails=(0.0, 0.0, 0.0, noise.tail_trailer_yaw), hubers=(jnp.inf,) * 3 + (noise.huber_trailer_yaw,),
+            tails=(0.0, 0.0, 0.0, noise.tail_trailer_yaw),
+            hubers=(jnp.inf, jnp.inf, noise.huber_dcap, noise.huber_trailer_yaw),
         )
 
     xs2, Ps2, acc2, nis2, ll2 = jax.vmap(run)(x0s, P0s)

@@ -309,6 +309,29 @@ def test_dcap_outlier_is_gated_and_a_dark_rear_camera_downweights_it():
     assert e_down < 0.25 * e_raw, (e_down, e_raw)
 
 
+def test_huber_dcap_limits_the_pull_of_a_biased_dcap_inside_the_gate():
+    """A dCAP whose articulation is off by 0.01 rad for 3 s (0.13 m at the rear camera; a few of its
+    own sigma, inside the gate, as on an unseen town): with GNSS reporting, the plain update follows
+    it most of the way, the robust one (huber_dcap 1) a third less; unbiased, both agree."""
+    geom, truth, speed, yaw_rate, tractor, trailer = _scene(seed=5)
+    T = speed.shape[0]
+    var = jnp.broadcast_to(jnp.asarray([0.03**2] * 3 + [0.003**2] * 3, jnp.float32), (T, 6))
+    bad = np.zeros(T, bool)
+    bad[20:50] = True
+    off = hitch.front_rear_from_articulation(jnp.asarray(truth["beta"] + 0.01 * bad, jnp.float32), geom)
+    plain, robust = fusion.FusionNoise(), fusion.FusionNoise(huber_dcap=1.0)
+    e = {}
+    for name, noise in (("plain", plain), ("robust", robust)):
+        out = _fuse(speed, yaw_rate, geom, noise, tractor=tractor, trailer=trailer, dcap_pose=off, dcap_cov=var)
+        assert not bool(jnp.any(out.rejected[bad, 2]))  # inside the gate: only the update's weight differs
+        e[name] = _dT(out.T_front_rear, truth["T_front_rear"])[bad].mean()
+    assert e["robust"] < 0.75 * e["plain"], e
+    T_gt = jnp.asarray(truth["T_front_rear"], jnp.float32)
+    clean = [_dT(_fuse(speed, yaw_rate, geom, noise, tractor=tractor, trailer=trailer, dcap_pose=T_gt,
+                       dcap_cov=var).T_front_rear, truth["T_front_rear"]).mean() for noise in (plain, robust)]
+    assert abs(clean[0] - clean[1]) < 0.01, clean
+
+
 def test_fit_gauss_markov_recovers_known_time_constant():
     rng = np.random.default_rng(0)
     S, T, tau, rho = 400, 24, 1.0, 0.7
