@@ -210,6 +210,10 @@ def load_calibrator(run_dir: str, step: int | str = "best", geometry: hitch.Hitc
 
     params, model_cfg, cfg, _ = load_params(run_dir, step)
     start = cfg.data.kinematic_start
+    if start == "trailer_vo_cue":
+        raise ValueError(f"{run_dir} was trained with data.kinematic_start='trailer_vo_cue' (the cue's travel along "
+                         "its own articulation), which the streaming cue does not measure yet; evaluate it with "
+                         "experiments.eval")
     if start == "trailer_vo" and trailer_cue is None:
         raise ValueError(f"{run_dir} was trained with data.kinematic_start='trailer_vo': pass trailer_cue="
                          "dcap_jax.baselines.runner.trailer_yaw_cue(<export>, <trailer type>)")

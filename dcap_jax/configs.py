@@ -61,7 +61,8 @@ class DataConfig:
     trailer_types: tuple[str, ...] = ()
     # Where the kinematic prior starts each clip: "zero" (what a vision-only calibrator knows) or
     # "trailer_vo" (the trailer cameras' yaw, online: runner.trailer_vo_articulation; the streaming
-    # calibrator computes it with a trailer_vo.TrailerYawCue).
+    # calibrator computes it with a trailer_vo.TrailerYawCue) or "trailer_vo_cue" (the same, the
+    # axle's travel along the cue's own articulation: runner.measure_trailer_vo travel="cue"; batch only).
     kinematic_start: str = "zero"
 
 

@@ -19,7 +19,16 @@ import numpy as np
 
 from dcap_jax.baselines import hitch
 
-KINEMATIC_STARTS = ("zero", "trailer_vo")
+KINEMATIC_STARTS = ("zero", "trailer_vo", "trailer_vo_cue")
+"""``"trailer_vo_cue"``: the trailer cameras' cue with the axle's travel along its own articulation
+(:func:`dcap_jax.baselines.runner.measure_trailer_vo` ``travel="cue"``); batch only for now: the
+streaming cue measures with the kinematics' travel."""
+
+
+def cue_travel(kinematic_start: str) -> str | None:
+    """The ``travel`` of :func:`dcap_jax.baselines.runner.measure_trailer_vo` a kinematic start
+    reads the trailer cameras with, or None where it reads none (``"zero"``)."""
+    return {"trailer_vo": "kinematics", "trailer_vo_cue": "cue"}.get(kinematic_start)
 
 
 def truck_inputs(root: str, index, geometry_split: str = "train", known_types=(),
@@ -47,7 +56,8 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
     if known_types:
         geoms = {t: g for t, g in geoms.items() if t in known_types}
         types = {n: runner.nearest_trailer_type(t, geoms) for n, t in types.items()}
-    beta_vo = runner.trailer_vo_articulation(root) if kinematic_start == "trailer_vo" else None
+    travel = cue_travel(kinematic_start)
+    beta_vo = runner.trailer_vo_articulation(root, travel=travel) if travel else None
     n = len(index)
     arms = np.zeros((n, 2, 4, 4), np.float32)
     kin = np.zeros((n, 2), np.float32)

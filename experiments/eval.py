@@ -29,7 +29,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from dcap_jax import checkpoint as ckpt
-from dcap_jax import data, metrics
+from dcap_jax import data, metrics, truck_inputs
 from dcap_jax import train as tr
 from dcap_jax.baselines import hitch, runner
 from dcap_jax.checkpoint import write_json_atomic
@@ -53,23 +53,24 @@ def variant_name(model_cfg) -> str:
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
 
 
-def trailer_vo_beta(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
+def trailer_vo_beta(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray,
+                    travel: str = "kinematics") -> np.ndarray:
     """``(N,)`` rad: the trailer cameras' articulation (:func:`runner.trailer_vo_articulation`, the
     online cue a ``data.kinematic_start="trailer_vo"`` run's prior starts from) on the frames
     ``(scene_index (N,), frame_index (N,))`` of an export whose scenes are ``scene_names``."""
-    beta = runner.trailer_vo_articulation(root)
+    beta = runner.trailer_vo_articulation(root, travel=travel)
     return np.array([beta[scene_names[int(i)]][int(f)] for i, f in zip(scene_index, frame_index)], np.float32)
 
 
 def trailer_vo_poses(root: str, scene_names, scene_index: np.ndarray, frame_index: np.ndarray,
                      train_split: str = "train", known_types: tuple[str, ...] = (),
-                     beta: np.ndarray | None = None) -> np.ndarray:
+                     beta: np.ndarray | None = None, travel: str = "kinematics") -> np.ndarray:
     """``(N, 4, 4)``: the row ``runner.KINEMATICS_VO`` (:func:`trailer_vo_beta` through the lever
     arms measured on ``train_split``, of the nearest of ``known_types`` where given) on the frames
     ``(scene_index (N,), frame_index (N,))``: the articulation a ``data.kinematic_start="trailer_vo"``
     run's prior starts from, on the frames it predicted. ``beta (N,)``: that articulation, where the
-    caller already has it."""
-    b = trailer_vo_beta(root, scene_names, scene_index, frame_index) if beta is None else beta
+    caller already has it; ``travel``: :func:`runner.measure_trailer_vo`'s."""
+    b = trailer_vo_beta(root, scene_names, scene_index, frame_index, travel) if beta is None else beta
     geoms = runner.workshop_geometry(root, train_split)
     if known_types:
         geoms = {t: g for t, g in geoms.items() if t in known_types}
@@ -128,9 +129,10 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
     if any(not (np.isfinite(t) and t > 0) for t in gate_taus):
         raise ValueError(f"gate_taus must be positive radians, got {gate_taus}")
-    if gate_taus and cfg.data.kinematic_start != "trailer_vo":
+    travel = truck_inputs.cue_travel(cfg.data.kinematic_start)
+    if gate_taus and travel is None:
         raise ValueError(f"gate_taus gates by the trailer cameras' articulation: {run_dir} has "
-                         f"data.kinematic_start={cfg.data.kinematic_start!r}, not 'trailer_vo'")
+                         f"data.kinematic_start={cfg.data.kinematic_start!r}, not 'trailer_vo' or 'trailer_vo_cue'")
 
     def with_rule(m):
         m = m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
@@ -174,12 +176,13 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     T_static_frames = np.stack([T_static[trailer_of[scene_names[int(i)]]] for i in pred["scene_index"]])
     names = np.asarray(source.source.maneuver_names)[pred["maneuver"]]
     errors = {"Static Calibration": metrics.pose_errors(T_static_frames, pred["T_gt"])}
-    if cfg.data.kinematic_start == "trailer_vo":
+    if travel is not None:
         # What the run's prior starts from, without the network: what dCAP adds is the difference.
-        beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"])
+        beta = trailer_vo_beta(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"], travel)
         T_cue = trailer_vo_poses(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"],
                                  cfg.data.train_split, () if measured_geometry else known, beta)
-        errors[runner.KINEMATICS_VO] = metrics.pose_errors(T_cue, pred["T_gt"])
+        cue_row = runner.KINEMATICS_VO if travel == "kinematics" else f"{runner.KINEMATICS_VO}, travel along the cue"
+        errors[cue_row] = metrics.pose_errors(T_cue, pred["T_gt"])
     errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))

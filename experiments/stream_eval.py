@@ -59,6 +59,9 @@ def stream_run(run_dir: str, split: str = "val", step: int | str = "best") -> di
     params, model_cfg, cfg, step = ckpt.load_params(run_dir, step)
     root = cfg.data.root
     truck = dcap.needs_arms(model_cfg)
+    if cfg.data.kinematic_start == "trailer_vo_cue":
+        raise ValueError(f"{run_dir}: data.kinematic_start='trailer_vo_cue' has no streaming cue yet; "
+                         "use experiments.eval")
     vo = cfg.data.kinematic_start == "trailer_vo"
     source = data.make_source(root, split, model_cfg.image_size, truck=truck, ego_motion=cfg.data.ego_motion,
                               kinematic_start=cfg.data.kinematic_start)

@@ -582,6 +582,14 @@ def trailer_camera_mounts(root: str, split: str = "train") -> dict[str, np.ndarr
     return out
 
 
+def axle_travel_along(s: SceneData, beta: np.ndarray) -> np.ndarray:
+    """``(T - 1,)`` m the trailer axle covers from each frame to the next along the articulation
+    ``beta (T,)`` (:func:`hitch.trailer_axle_speed` from the odometry, trapezoidal)."""
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    v2 = np.asarray(hitch.trailer_axle_speed(f32(beta), f32(s.speed), f32(s.yaw_rate), s.geometry), np.float64)
+    return 0.5 * (v2[:-1] + v2[1:]) * s.dt
+
+
 def trailer_axle_travel(s: SceneData, start_shrink: float) -> np.ndarray:
     """``(T - 1,)`` m the trailer axle covers from each frame to the next, from the odometry alone:
     :func:`hitch.trailer_axle_speed` along the articulation of the GNSS-free kinematics (started at
@@ -592,12 +600,12 @@ def trailer_axle_travel(s: SceneData, start_shrink: float) -> np.ndarray:
     v, w = f32(s.speed), f32(s.yaw_rate)
     beta = _kinematics_jit(v, w, s.geometry, dt=s.dt,
                            beta0=hitch.steady_state_start(v[0], w[0], s.geometry, f32(start_shrink)))
-    v2 = np.asarray(hitch.trailer_axle_speed(beta, v, w, s.geometry), np.float64)
-    return 0.5 * (v2[:-1] + v2[1:]) * s.dt
+    return axle_travel_along(s, np.asarray(beta))
 
 
 def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
-                          cache: str | None = None, start_shrink: float = 0.0) -> dict[str, np.ndarray]:
+                          cache: str | None = None, start_shrink: float = 0.0,
+                          travel_along: tuple[str, dict[str, np.ndarray]] | None = None) -> dict[str, np.ndarray]:
     """``{scene: (3, T - 1)}``: each trailer camera's yaw increments (:mod:`trailer_vo`) per scene.
 
     ``mounts``: :func:`trailer_camera_mounts` of the training split (the nearest trailer type
@@ -605,7 +613,8 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
     :func:`trailer_axle_travel` with ``start_shrink``. ``cache``: an ``.npz`` that keeps the
     increments between runs (a few seconds of OpenCV per scene): scenes it holds, written with the
     same ``cfg``, are read back, the others measured, and the file rewritten with all of them
-    (temporary file, then rename).
+    (temporary file, then rename). ``travel_along``: ``(label, {scene: (T,)})``, the travel taken
+    along that articulation instead (:func:`axle_travel_along`; ``label`` names it in the cache key).
     """
     from dcap_jax.stt4at import rig
 
@@ -613,6 +622,8 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
     # The share to 6 decimals: its last digits differ between XLA backends (the steady states it is
     # fitted on come from jax), and a GPU process must find a cache a CPU process wrote.
     key = repr(cfg) + (f", travel start_shrink={start_shrink:.6f}" if cfg.method == "nonholonomic" else "")
+    if travel_along is not None and cfg.method == "nonholonomic":
+        key += f", travel along {travel_along[0]}"
     have: dict[str, np.ndarray] = {}
     if cache and os.path.isfile(cache):
         with np.load(cache, allow_pickle=False) as z:
@@ -630,7 +641,9 @@ def trailer_vo_increments(split: Split, mounts: dict[str, np.ndarray], cfg=None,
         if T_mount is None:
             T_mount = mounts[nearest_trailer_type(s.trailer_type, mounts)]
         # Only the wheel constraint reads the travel (a hitch-kinematics run per scene).
-        travel = trailer_axle_travel(s, start_shrink) if cfg.method == "nonholonomic" else None
+        travel = None if cfg.method != "nonholonomic" else (
+            trailer_axle_travel(s, start_shrink) if travel_along is None
+            else axle_travel_along(s, travel_along[1][s.name]))
         out[s.name] = trailer_vo.scene_camera_increments(split.index.image_paths[s.rows][:, cams],
                                                          split.index.K[s.rows[0]][cams], T_mount, cfg, travel=travel)
         bar.update()
@@ -703,36 +716,68 @@ TRAILER_VO_CACHE = "runs/trailer_vo"
 """Where :func:`trailer_vo_articulation` and ``experiments.pose_table --trailer-vo`` keep the increments."""
 
 
-def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE, cfg=None
-                       ) -> tuple[dict[str, np.ndarray], TrailerVOFit]:
+TRAVELS = ("kinematics", "cue")
+"""Where :func:`measure_trailer_vo` takes the trailer axle's travel between frames from."""
+
+
+def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str = TRAILER_VO_CACHE, cfg=None,
+                       travel: str = "kinematics") -> tuple[dict[str, np.ndarray], TrailerVOFit]:
     """The trailer cameras' increments of the scenes of ``train`` (a training split) and ``others``
     (:func:`trailer_vo_increments` with ``cfg``, kept under ``cache`` as ``<export
     name>_<split>.npz``, the export being each split's own, with ``_<method>`` appended for another
     method than the default's), and the :class:`TrailerVOFit` of ``train``: what
     :func:`trailer_vo_baseline` needs. ``others`` may come from other exports than ``train`` (a
-    faulted copy's val split, its mounts measured on the clean training split)."""
+    faulted copy's val split, its mounts measured on the clean training split).
+
+    ``travel``: ``"kinematics"`` takes the axle's travel along the GNSS-free kinematics from the
+    fitted share of the steady state (:func:`trailer_axle_travel`); ``"cue"`` measures every
+    increment again with the travel along the articulation that the first measurement's cue gives
+    (:func:`trailer_vo_baseline`'s, online, so causal) and fits anew on those (files ``..._cue.npz``).
+    Why: where a clip starts deep in a turn the kinematics from the steady state put the trailer
+    nearly straight, so its axle seems to cover the tractor's distance; on a U-turn of the Town02
+    val split that overstated the travel by 40 % and the yaw by 23 % (5.7 mrad RMS against 1.3 with
+    the true travel). Chosen on four val splits (``docs/results.md``, ``trailer_vo_travel_val``).
+    """
+    if travel not in TRAVELS:
+        raise ValueError(f"measure_trailer_vo: travel must be one of {TRAVELS}, got {travel!r}")
     mounts = trailer_camera_mounts(train.root, "train")
     shrink = fit_start_shrink(train)
+    # Each method its own file: one file rewritten by turns would be measured again every time.
+    tag = "" if cfg is None or cfg == trailer_vo.VOConfig() else f"_{cfg.method}" + (
+        "" if cfg.above_horizon_px is None else f"_sky{cfg.above_horizon_px:g}")
     increments: dict[str, np.ndarray] = {}
     for sp in (train, *others):
         # Named after the split's own export: a faulted copy's images (a blacked-out camera) must
         # never be read from the clean export's cache, which holds the same scene names.
         stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
-        # Each method its own file: one file rewritten by turns would be measured again every time.
-        tag = "" if cfg is None or cfg == trailer_vo.VOConfig() else f"_{cfg.method}" + (
-            "" if cfg.above_horizon_px is None else f"_sky{cfg.above_horizon_px:g}")
         increments.update(trailer_vo_increments(sp, mounts, cfg, cache=f"{stem}_{sp.name}{tag}.npz",
                                                 start_shrink=shrink))
-    return increments, fit_trailer_vo(train, increments)
+    fit = fit_trailer_vo(train, increments)
+    if travel == "kinematics":
+        return increments, fit
+    # The first measurement's cue, fitted on the training split; its fit is in the key, since the
+    # articulation the travel follows depends on it.
+    # Rounded: the last digits differ between XLA backends, as with the start share above.
+    along = (f"the cue of shrink={fit.shrink:.6f} prior_std={fit.prior_std:.6f} meas_std={fit.meas_std:.4e} "
+             f"floor={fit.spread_floor:.4e} gain={fit.spread_gain:.4f}",
+             {s.name: _trailer_vo_beta(s, increments[s.name], fit)
+                                   for sp in (train, *others) for s in sp.scenes})
+    again: dict[str, np.ndarray] = {}
+    for sp in (train, *others):
+        stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
+        again.update(trailer_vo_increments(sp, mounts, cfg, cache=f"{stem}_{sp.name}{tag}_cue.npz",
+                                           start_shrink=shrink, travel_along=along))
+    return again, fit_trailer_vo(train, again)
 
 
-def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[str, np.ndarray]:
+def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: str = "kinematics"
+                            ) -> dict[str, np.ndarray]:
     """``{scene: (T,)}``: the online articulation of :func:`trailer_vo_baseline` for every scene of
     the export at ``root`` (train, val and test), fitted on its training split
     (:func:`measure_trailer_vo`). Kept per process while neither the export's splits nor a cache
     file of it changes: ``make train`` builds four sources of one export (train, val and the two
     evaluations), about 15 s of fitting each on 2 cores."""
-    key = (os.path.abspath(root), os.path.abspath(cache))
+    key = (os.path.abspath(root), os.path.abspath(cache), travel)
     held = _ARTICULATIONS.get(key)
     if held is None or held[0] != _articulation_stamp(root, cache):
         from dcap_jax import data
@@ -742,13 +787,13 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE) -> dict[st
         with jax.default_device(jax.devices("cpu")[0]):
             train = load_split(root, "train")
             others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
-            increments, fit = measure_trailer_vo(train, others, cache)
+            increments, fit = measure_trailer_vo(train, others, cache, travel=travel)
             beta = {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
         held = _ARTICULATIONS[key] = (_articulation_stamp(root, cache), beta)
     return {name: b.copy() for name, b in held[1].items()}
 
 
-_ARTICULATIONS: dict[tuple[str, str], tuple[tuple, dict[str, np.ndarray]]] = {}
+_ARTICULATIONS: dict[tuple[str, str, str], tuple[tuple, dict[str, np.ndarray]]] = {}
 
 
 def _articulation_stamp(root: str, cache: str) -> tuple:

@@ -571,6 +571,43 @@ def test_trailer_vo_increments_are_cached_per_config(splits, tmp_path, monkeypat
     assert all(not np.array_equal(other[n], first[n]) for n in first)
 
 
+def test_trailer_vo_travel_along_an_articulation_reaches_the_wheel_constraint(splits, tmp_path, monkeypatch):
+    """``travel_along`` hands the wheel constraint the axle's travel along the given articulation,
+    keeps its own cache key, and along the kinematics' own articulation is the default's travel;
+    an unknown travel source is refused."""
+    from dcap_jax.baselines import trailer_vo
+
+    train, val = splits
+    seen = []
+
+    def fake(paths, K, T, cfg, travel=None):
+        seen.append(travel)
+        return np.zeros((3, len(paths) - 1))
+
+    monkeypatch.setattr(trailer_vo, "scene_camera_increments", fake)
+    mounts = {"53ft": np.tile(np.eye(4), (3, 1, 1))}
+    cache = str(tmp_path / "vo.npz")
+    runner.trailer_vo_increments(val, mounts, cache=cache, start_shrink=0.3)
+    default = list(seen)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    own = {}
+    for s in val.scenes:
+        beta0 = hitch.steady_state_start(f32(s.speed[0]), f32(s.yaw_rate[0]), s.geometry, f32(0.3))
+        own[s.name] = np.asarray(hitch.hitch_kinematics(f32(s.speed), f32(s.yaw_rate), s.geometry, dt=s.dt,
+                                                        beta0=beta0))
+    runner.trailer_vo_increments(val, mounts, cache=cache, start_shrink=0.3, travel_along=("own", own))
+    assert len(seen) == 2 * len(val.scenes)  # another key: measured again
+    for a, b in zip(default, seen[len(val.scenes):]):
+        np.testing.assert_allclose(b, a, rtol=1e-5)
+    bent = {n: b - 0.5 for n, b in own.items()}
+    runner.trailer_vo_increments(val, mounts, cache=cache, start_shrink=0.3, travel_along=("bent", bent))
+    s0 = val.scenes[0]
+    np.testing.assert_allclose(seen[-len(val.scenes)], runner.axle_travel_along(s0, bent[s0.name]))
+    assert not np.allclose(seen[-len(val.scenes)], default[0])
+    with pytest.raises(ValueError, match="travel must be one of"):
+        runner.measure_trailer_vo(train, (), str(tmp_path), travel="gnss")
+
+
 def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export_root, monkeypatch):
     from dcap_jax import calibrator, configs, truck_inputs
 
@@ -580,8 +617,14 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     # Each scene's claimed articulation, frame by frame: scene number + frame / 100.
     claimed = {name: si + np.arange(int((index.scene_index == si).sum())) / 100.0
                for si, name in enumerate(index.scene_names)}
-    monkeypatch.setattr(runner, "trailer_vo_articulation", lambda r: claimed if r == root else None)
+    asked = []
+    monkeypatch.setattr(runner, "trailer_vo_articulation",
+                        lambda r, travel="kinematics": asked.append(travel) or (claimed if r == root else None))
     vo = truck_inputs.truck_inputs(root, index, kinematic_start="trailer_vo")
+    # The cue measured with the axle's travel along its own articulation is asked for by its name.
+    cue = truck_inputs.truck_inputs(root, index, kinematic_start="trailer_vo_cue")
+    assert asked == ["kinematics", "cue"]
+    np.testing.assert_array_equal(cue["kin"], vo["kin"])
     np.testing.assert_allclose(vo["kin"][:, 0], index.scene_index + index.frame_index / 100.0, atol=1e-6)
     np.testing.assert_array_equal(vo["kin"][:, 1], zero["kin"][:, 1])  # the sensitivity is the ego motion's
     np.testing.assert_array_equal(vo["arms"], zero["arms"])
@@ -608,6 +651,10 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     cfg = configs.TrainConfig()
     with pytest.raises(ValueError, match="kinematic_start='zero'.*no trailer_cue"):
         calibrator.load_calibrator("runs/some_run", trailer_cue=object())
+    cfg = configs.TrainConfig(data=configs.DataConfig(kinematic_start="trailer_vo_cue"))
+    with pytest.raises(ValueError, match="trailer_vo_cue.*streaming cue does not measure"):
+        calibrator.load_calibrator("runs/some_run", trailer_cue=object())
+    cfg = configs.TrainConfig()
     # experiments.eval's gate reads the same cue: the member's pose within tau of straight.
     got = evaluate.trailer_vo_beta(root, index.scene_names, index.scene_index[order], index.frame_index[order])
     np.testing.assert_allclose(got, beta, atol=1e-6)
