@@ -14,8 +14,9 @@ Town01 / Town02 held out; ``data/default_colours_sv`` the stress val of ``--repa
 scored once, on ``data/default_arc``. Measuring the second increments takes about 2.5 s a scene on
 2 cores (cached in ``runs/trailer_vo``, ``..._cue.npz``).
 
-Expect on val (2-core CPU, 2026-12-25): ΔT 0.093 -> 0.076, 0.103 -> see the table, 0.324 -> 0.130
-(default val, Town01 held out, Town02 held out).
+Expect (2-core CPU, 2026-12-25), ΔT of the cue: on val 0.093 -> 0.076, 0.103 -> 0.077, 0.324 ->
+0.130 and 0.074 -> 0.067 m (default val, Town01 held out, Town02 held out, stress val); on test
+(``data/default_arc``) 0.150 -> 0.151.
 """
 
 from __future__ import annotations

@@ -776,7 +776,7 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: st
     the export at ``root`` (train, val and test), fitted on its training split
     (:func:`measure_trailer_vo`). Kept per process while neither the export's splits nor a cache
     file of it changes: ``make train`` builds four sources of one export (train, val and the two
-    evaluations), about 15 s of fitting each on 2 cores."""
+    evaluations), about 15 s of fitting each on 2 cores. ``travel``: :func:`measure_trailer_vo`'s."""
     key = (os.path.abspath(root), os.path.abspath(cache), travel)
     held = _ARTICULATIONS.get(key)
     if held is None or held[0] != _articulation_stamp(root, cache):

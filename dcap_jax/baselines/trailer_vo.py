@@ -453,7 +453,9 @@ class TrailerYawCue:
     (:func:`dcap_jax.baselines.runner.trailer_camera_mounts`); ``geometry`` the truck's
     :class:`~dcap_jax.baselines.hitch.HitchGeometry`; ``fit`` the training clips'
     :class:`TrailerVOFit`; ``dt`` the frame interval (s). Build one from an export with
-    :func:`dcap_jax.baselines.runner.trailer_yaw_cue`. OpenCV runs the cameras in threads.
+    :func:`dcap_jax.baselines.runner.trailer_yaw_cue`. OpenCV runs the cameras in threads. It
+    measures once, with the travel along the GNSS-free kinematics (``measure_trailer_vo``'s
+    ``travel="kinematics"``); the second measurement of ``travel="cue"`` is batch only.
     """
 
     def __init__(self, K, T_trailer_cam, geometry: hitch.HitchGeometry, fit: TrailerVOFit,
