@@ -38,7 +38,8 @@ docstring says what each of its choices is and how it was chosen) with two chang
 
 Expected on the 2-core CPU (a fresh clone of 3d508b9, 2026-12-24, nothing else heavy running: 12
 min 4 s in all with the venv build; data/default_colours 4.7 min, the trailer cameras' increments and
-1,728 training steps 5.8 min, then the two evaluations), next to static calibration and the cue
+1,728 training steps 5.8 min, then the two evaluations; a clone of 3905eda, 2026-12-25, printed the
+same rows in 15 min 17 s, the machine slower that day), next to static calibration and the cue
 alone (the row the prior starts from, without the network):
 
     split 'val' (312 frames)
