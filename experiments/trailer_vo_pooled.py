@@ -28,12 +28,11 @@ import datetime
 import os
 import sys
 
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from dcap_jax import metrics
-from dcap_jax.baselines import hitch, runner, trailer_vo
+from dcap_jax.baselines import runner, trailer_vo
 from dcap_jax.stt4at import rig
 
 CACHE = "runs/trailer_vo_pooled"
@@ -81,27 +80,36 @@ def _cached_pooled(split: runner.Split, train: runner.Split) -> dict[str, np.nda
     return out
 
 
+def cue_poses(sp: runner.Split, beta: dict[str, np.ndarray]) -> np.ndarray:
+    """``(N, 4, 4)``: the cue's poses on ``sp`` from its articulation ``{scene: (T,)}``, through the
+    lever arms measured on the training split (``experiments.eval``'s row)."""
+    from experiments import eval as evaluate
+
+    names = [s.name for s in sp.scenes]
+    scene_index = np.concatenate([np.full(len(s.rows), i) for i, s in enumerate(sp.scenes)])
+    return evaluate.trailer_vo_poses(sp.root, names, scene_index, sp.frame_index,
+                                     beta=np.concatenate([beta[n] for n in names]))
+
+
+def increment_rms_mrad(sp: runner.Split, dyaw: dict[str, np.ndarray]) -> float:
+    """The RMS error (mrad) of the trailer's increments ``{scene: (T - 1,)}`` against the true ones."""
+    e = np.concatenate([dyaw[s.name] - runner.true_trailer_yaw_increments(sp, s) for s in sp.scenes])
+    return float(np.sqrt(np.nanmean(e**2)) * 1e3)
+
+
 def compare(root: str) -> dict[str, dict]:
-    """``{row: metrics.summarize(...)}`` plus ``{row + " increments": rms mrad}`` for one export's val."""
+    """``{"rows": {row: metrics.summarize(...)}, "rms_mrad": {row: float}}`` for one export's val."""
     train, val = runner.load_split(root, "train"), runner.load_split(root, "val")
     per_camera, _ = runner.measure_trailer_vo(train, (val,))
     pooled = {**_cached_pooled(train, train), **_cached_pooled(val, train)}
-    geoms = runner.workshop_geometry(root, "train")
     rows, rms = {}, {}
     for name, combined in (("median of the cameras' yaws", None), ("the cameras' matches pooled", pooled)):
         fit = runner.fit_trailer_vo(train, per_camera, combined)
-        T, T_gt, err = [], [], []
-        for s in val.scenes:
-            c = None if combined is None else combined[s.name]
-            beta = runner._trailer_vo_beta(s, per_camera[s.name], fit, c)
-            g = geoms[runner.nearest_trailer_type(s.trailer_type, geoms)]
-            T.append(np.asarray(hitch.front_rear_from_articulation(jnp.asarray(beta, jnp.float32), g), np.float64))
-            T_gt.append(s.T_front_rear)
-            dyaw = trailer_vo.trailer_yaw_increments(per_camera[s.name]) if c is None else c
-            err.append(dyaw - runner.true_trailer_yaw_increments(val, s))
-        rows[f"Cue, {name}"] = metrics.summarize(metrics.pose_errors(np.concatenate(T), np.concatenate(T_gt)))
-        e = np.concatenate(err)
-        rms[f"Cue, {name}"] = float(np.sqrt(np.nanmean(e**2)) * 1e3)
+        dyaw = {s.name: trailer_vo.trailer_yaw_increments(per_camera[s.name]) if combined is None
+                else combined[s.name] for s in val.scenes}
+        beta = {s.name: runner._trailer_vo_beta(s, per_camera[s.name], fit, dyaw[s.name]) for s in val.scenes}
+        rows[f"Cue, {name}"] = metrics.summarize(metrics.pose_errors(cue_poses(val, beta), val.T_front_rear))
+        rms[f"Cue, {name}"] = increment_rms_mrad(val, dyaw)
     return {"rows": rows, "rms_mrad": rms}
 
 

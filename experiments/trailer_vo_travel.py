@@ -26,11 +26,9 @@ import datetime
 import os
 import sys
 
-import jax.numpy as jnp
-import numpy as np
-
 from dcap_jax import metrics
-from dcap_jax.baselines import hitch, runner, trailer_vo
+from dcap_jax.baselines import runner, trailer_vo
+from experiments.trailer_vo_pooled import cue_poses, increment_rms_mrad
 
 ROWS = {"kinematics": "Cue, travel along the GNSS-free kinematics", "cue": "Cue, travel along the cue's articulation"}
 
@@ -41,15 +39,10 @@ def compare(root: str, split: str) -> dict[str, dict]:
     rows, rms = {}, {}
     for travel, name in ROWS.items():
         increments, fit = runner.measure_trailer_vo(train, (sp,), travel=travel)
-        # The lever arms measured on the training split (the nearest trained type), as experiments.eval's row.
-        geoms = runner.workshop_geometry(root, "train")
-        T = np.concatenate([np.asarray(hitch.front_rear_from_articulation(
-            jnp.asarray(runner._trailer_vo_beta(s, increments[s.name], fit), jnp.float32),
-            geoms[runner.nearest_trailer_type(s.trailer_type, geoms)]), np.float64) for s in sp.scenes])
-        rows[name] = metrics.summarize(metrics.pose_errors(T, sp.T_front_rear), groups=sp.maneuver)
-        e = np.concatenate([trailer_vo.trailer_yaw_increments(increments[s.name])
-                            - runner.true_trailer_yaw_increments(sp, s) for s in sp.scenes])
-        rms[name] = float(np.sqrt(np.nanmean(e**2)) * 1e3)
+        beta = {s.name: runner._trailer_vo_beta(s, increments[s.name], fit) for s in sp.scenes}
+        rows[name] = metrics.summarize(metrics.pose_errors(cue_poses(sp, beta), sp.T_front_rear), groups=sp.maneuver)
+        rms[name] = increment_rms_mrad(sp, {s.name: trailer_vo.trailer_yaw_increments(increments[s.name])
+                                            for s in sp.scenes})
     return {"rows": rows, "rms_mrad": rms}
 
 

@@ -745,13 +745,15 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
     # Each method its own file: one file rewritten by turns would be measured again every time.
     tag = "" if cfg is None or cfg == trailer_vo.VOConfig() else f"_{cfg.method}" + (
         "" if cfg.above_horizon_px is None else f"_sky{cfg.above_horizon_px:g}")
-    increments: dict[str, np.ndarray] = {}
-    for sp in (train, *others):
+
+    def cache_file(sp: Split, suffix: str = "") -> str:
         # Named after the split's own export: a faulted copy's images (a blacked-out camera) must
         # never be read from the clean export's cache, which holds the same scene names.
-        stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
-        increments.update(trailer_vo_increments(sp, mounts, cfg, cache=f"{stem}_{sp.name}{tag}.npz",
-                                                start_shrink=shrink))
+        return os.path.join(cache, f"{os.path.basename(os.path.abspath(sp.root))}_{sp.name}{tag}{suffix}.npz")
+
+    increments: dict[str, np.ndarray] = {}
+    for sp in (train, *others):
+        increments.update(trailer_vo_increments(sp, mounts, cfg, cache=cache_file(sp), start_shrink=shrink))
     fit = fit_trailer_vo(train, increments)
     if travel == "kinematics":
         return increments, fit
@@ -760,13 +762,11 @@ def measure_trailer_vo(train: Split, others: tuple[Split, ...] = (), cache: str 
     # Rounded: the last digits differ between XLA backends, as with the start share above.
     along = (f"the cue of shrink={fit.shrink:.6f} prior_std={fit.prior_std:.6f} meas_std={fit.meas_std:.4e} "
              f"floor={fit.spread_floor:.4e} gain={fit.spread_gain:.4f}",
-             {s.name: _trailer_vo_beta(s, increments[s.name], fit)
-                                   for sp in (train, *others) for s in sp.scenes})
+             {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes})
     again: dict[str, np.ndarray] = {}
     for sp in (train, *others):
-        stem = os.path.join(cache, os.path.basename(os.path.abspath(sp.root)))
-        again.update(trailer_vo_increments(sp, mounts, cfg, cache=f"{stem}_{sp.name}{tag}_cue.npz",
-                                           start_shrink=shrink, travel_along=along))
+        again.update(trailer_vo_increments(sp, mounts, cfg, cache=cache_file(sp, "_cue"), start_shrink=shrink,
+                                           travel_along=along))
     return again, fit_trailer_vo(train, again)
 
 

@@ -272,17 +272,26 @@ def nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, tr
     :func:`_arc_residuals` at ``ransac_px``.
     """
     fail = float("nan"), 0
-    m = _matches(feats_a, feats_b, cfg, K)
-    if m is None:
+    terms = _arc_terms(feats_a, feats_b, K, T_body_cam, cfg)
+    if terms is None:
         return fail
-    T_body_cam = np.asarray(T_body_cam, np.float64)
-    fa, fb = _bearings(m[0], K, T_body_cam[:3, :3]), _bearings(m[1], K, T_body_cam[:3, :3])
-    thr = cfg.ransac_px / float(K[0, 0])
-    o = T_body_cam[:3, 3]
+    fa, fb, o, thr = terms
     theta = _grid_yaw(lambda th: np.minimum(_arc_residuals(fa, fb, th, travel, o) ** 2, thr**2).sum(1),
                       cfg.planar_max_yaw)
     n_in = int(np.sum(_arc_residuals(fa, fb, np.array([theta]), travel, o)[0] < thr))
     return (theta, n_in) if n_in >= cfg.min_matches else fail
+
+
+def _arc_terms(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, cfg: VOConfig):
+    """One camera's matches for the wheel constraint: unit bearings ``(N, 3)`` of view a and b in
+    the body frame, the camera's position ``(3,)`` in it and the MSAC threshold (rad); None when
+    the views do not match."""
+    m = _matches(feats_a, feats_b, cfg, K)
+    if m is None:
+        return None
+    T_body_cam = np.asarray(T_body_cam, np.float64)
+    R = T_body_cam[:3, :3]
+    return _bearings(m[0], K, R), _bearings(m[1], K, R), T_body_cam[:3, 3], cfg.ransac_px / float(K[0, 0])
 
 
 def rig_nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray, travel: float,
@@ -301,16 +310,8 @@ def rig_nonholonomic_yaw(feats_a, feats_b, K: np.ndarray, T_body_cam: np.ndarray
     increments. Not the default.
     """
     K, T_body_cam = np.asarray(K, np.float64), np.asarray(T_body_cam, np.float64)
-    terms = []
-    for c in range(len(K)):
-        if feats_a[c] is None or feats_b[c] is None:
-            continue
-        m = _matches(feats_a[c], feats_b[c], cfg, K[c])
-        if m is None:
-            continue
-        R = T_body_cam[c, :3, :3]
-        terms.append((_bearings(m[0], K[c], R), _bearings(m[1], K[c], R), T_body_cam[c, :3, 3],
-                      cfg.ransac_px / float(K[c][0, 0])))
+    terms = [t for c in range(len(K)) if feats_a[c] is not None and feats_b[c] is not None
+             for t in (_arc_terms(feats_a[c], feats_b[c], K[c], T_body_cam[c], cfg),) if t is not None]
     if not terms:
         return float("nan"), 0
 
