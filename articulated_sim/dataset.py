@@ -66,7 +66,7 @@ from dcap_jax.stt4at import reader
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 4  # bump when the output of a config changes: old folders then refuse to resume
+GENERATOR_VERSION = 5  # bump when the output of a config changes: old folders then refuse to resume
 MAP_RESOLUTION = export.MAP_RESOLUTION
 TURNING = tuple(m for m in scenarios.MANEUVERS if m != "straight")
 RENDERERS = ("mujoco", "jit")  # camera backends: articulated_sim.raster (MuJoCo's OpenGL), render (jit ray caster)
@@ -570,9 +570,9 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
                 for j, i in enumerate(idx):
                     if i in todo:
                         scenario = _numpy(_take(sc, i))
-                        start, traj, truck_geoms = _clip(model, scenario, _take(trajs, j), lengths[i])
+                        start, traj, truck_geoms, upto = _clip(model, scenario, _take(trajs, j), lengths[i])
                         task = (cfg, out, i, scenario, start, traj, truck_geoms, _numpy(model.rig), town_list[i],
-                                slots, tt)
+                                slots, tt, upto)
                         pending[pool.submit(_write_one, *task)] = i
                 for f in [f for f in pending if f.done()]:
                     _collect(f, pending.pop(f), bar)
@@ -590,23 +590,28 @@ def _generate(cfg: DatasetConfig, out: str, progress: bool, workers: int, compil
 
 
 def _clip(model: truck.TruckModel, scenario: scenarios.Scenario, traj_full: types.Trajectory, length: int
-          ) -> tuple[int, types.Trajectory, types.Geoms]:
-    """The exported clip of a rollout: its first frame, the trajectory (time from 0) and the truck's
-    geoms over it, NumPy. Here, not in the workers: the truck's kinematics compiles once per trailer
-    type with the model as a constant, so doing it in one process saves every worker that compile."""
+          ) -> tuple[int, types.Trajectory, types.Geoms, types.Trajectory]:
+    """The exported clip of a rollout: its first frame, the trajectory (time from 0), the truck's
+    geoms over it, and the rollout from frame 0 to the clip's end (whose frames before the clip
+    give the odometry's lead-in), NumPy. Here, not in the workers: the truck's kinematics compiles
+    once per trailer type with the model as a constant, so doing it in one process saves every
+    worker that compile."""
     start = _clip_start(scenario, length)
     traj = jax.tree.map(lambda x: x[start : start + length], traj_full)
     traj = traj.replace(time=traj.time - traj.time[0])
-    return start, _numpy(traj), _numpy(truck.truck_geoms_batch(model, jnp.asarray(traj.qpos)))
+    upto = jax.tree.map(lambda x: x[: start + length], traj_full)
+    return start, _numpy(traj), _numpy(truck.truck_geoms_batch(model, jnp.asarray(traj.qpos))), _numpy(upto)
 
 
 def _write_one(cfg: DatasetConfig, out: str, i: int, scenario: scenarios.Scenario, start: int, traj: types.Trajectory,
                truck_geoms: types.Geoms, rig: types.CameraRig, town: towns.Town, slots: dict[int, int],
-               trailer_type: str) -> None:
-    """Everything of scene ``i`` after physics: agents, images, LiDAR, GNSS-IMU, files (in a worker).
+               trailer_type: str, upto: types.Trajectory) -> None:
+    """Everything of scene ``i`` after physics: agents, images, LiDAR, GNSS-IMU, CAN bus, files (in
+    a worker).
 
     ``traj`` is the exported clip (``start`` its first rollout frame), ``truck_geoms`` the truck
-    over it (:func:`_clip`), ``rig`` the trailer type's cameras."""
+    over it, ``upto`` the rollout from frame 0 to the clip's end (:func:`_clip`), ``rig`` the
+    trailer type's cameras."""
     agent_cfg = agents.AgentConfig(cfg.num_vehicles, cfg.num_pedestrians, cfg.num_cyclists)
     lidar_cfg = lidar.LidarConfig(channels=cfg.lidar_channels, azimuth_steps=cfg.lidar_azimuths)
     keys = _scene_keys(cfg.seed, i)
@@ -629,6 +634,12 @@ def _write_one(cfg: DatasetConfig, out: str, i: int, scenario: scenarios.Scenari
     readings = {unit: {f: np.asarray(getattr(getattr(g, unit), f)) for f in ("position", "heading", "gyro", "accel")}
                 for unit in ("tractor", "trailer")}
     readings["tractor"]["wheel_speed"] = np.asarray(g.wheel_speed)  # the tractor's odometry, next to its gyro
+    # Its own stream of the scene's GNSS key: the clip's readings stay those of a key without it.
+    lead = gnss.simulate_lead_in(upto, start, g, jax.random.fold_in(keys["gnss"], 3))
+    can_bus = {"time": np.concatenate([(np.arange(start) - start) / types.FRAME_RATE_HZ, np.asarray(traj.time)]),
+               "wheel_speed": np.concatenate([np.asarray(lead.wheel_speed), np.asarray(g.wheel_speed)]),
+               "gyro": np.concatenate([np.asarray(lead.gyro), np.asarray(g.tractor.gyro)]),
+               "accel": np.concatenate([np.asarray(lead.accel), np.asarray(g.tractor.accel)])}
     keep = np.flatnonzero(np.asarray(tracks.valid))
     T = length
     agent_tracks = export.AgentTracks(
@@ -645,7 +656,7 @@ def _write_one(cfg: DatasetConfig, out: str, i: int, scenario: scenarios.Scenari
         agents=agent_tracks, map_name=name, world_offset=np.array([-smap.origin[0], -smap.origin[1], 0.0]),
         description=f"{town_name}, {scenarios.MANEUVERS[int(scenario.maneuver)]}, {trailer_type} trailer, "
                     f"frames {start}-{start + length - 1} of the rollout",
-        dense={k: frames[k] for k in export.DENSE_FIELDS} if cfg.dense else None,
+        dense={k: frames[k] for k in export.DENSE_FIELDS} if cfg.dense else None, can_bus=can_bus,
     )
     export.write_scene(out, scene, jpeg_quality=cfg.jpeg_quality)
 

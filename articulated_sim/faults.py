@@ -28,7 +28,8 @@ Scenarios (T = frames of a scene at 10 Hz; windows are clipped to the clip):
   not flagged.
 * ``odometry_scale``: the tractor's wheel speed (``gnss_imu.wheel_speed`` of the tractor unit)
   scaled by ``1 +- U(3 %, 8 %)``; an export that has no ``wheel_speed`` (generator < v4) gets one,
-  computed from ``ego_pose`` as the baselines do, then scaled.
+  computed from ``ego_pose`` as the baselines do, then scaled. The CAN bus's ``vehicle_speed``
+  (its lead-in included) gets the same scale.
 
 The copy hard-links every file it does not change (an export is tens of MB of JPEGs); changed
 files are written new, so the source never changes. It is built in ``<out>.tmp`` and renamed.
@@ -48,7 +49,7 @@ import sys
 
 import numpy as np
 
-from dcap_jax.stt4at import reader, rig
+from dcap_jax.stt4at import reader, rig, schema
 
 log = logging.getLogger(__name__)
 
@@ -244,6 +245,14 @@ def _apply_scene(root: str, tables: dict, toks: list[str], scenario: str, plan: 
             _write_image(path, np.clip(rng.normal(mean, std, (h, w, 3)), 0, 255).astype(np.uint8))
 
 
+def _scale_can_bus(root: str, scene: str, scale: float) -> None:
+    """The same scale on the scene's CAN bus wheel speed, lead-in included (a tyre's radius is wrong
+    over the whole drive), where the export has a CAN bus."""
+    path = os.path.join(root, schema.CAN_BUS_DIR, f"{scene}_vehicle_monitor.json")
+    if os.path.isfile(path):
+        _write_json(path, [{**r, "vehicle_speed": float(r["vehicle_speed"]) * scale} for r in _read_json(path)])
+
+
 def _rewrite_tables(root: str, version: str, changed: dict[str, dict]) -> None:
     """Replace changed records (by token) in the merged tables and in every scene's tables.json."""
     for name in ("gnss_imu", "sample_data"):
@@ -301,6 +310,8 @@ def apply_fault(src: str, out: str, scenario: str, seed: int = 0, split: str = "
         toks = per_scene[scene]
         plans[scene] = plan_scene(scenario, scene, len(toks), seed, config)
         _apply_scene(tmp, tables, toks, scenario, plans[scene], config, changed)
+        if scenario == "odometry_scale":
+            _scale_can_bus(tmp, scene, plans[scene]["scale"])
     _rewrite_tables(tmp, version, changed)
     manifest = {"scenario": scenario, "seed": seed, "split": split, "source": os.path.abspath(src),
                 "config": dataclasses.asdict(config), "scenes": plans}

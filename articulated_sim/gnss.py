@@ -3,6 +3,7 @@
     readings = gnss.simulate_gnss_imu(traj, key)            # GnssImuPair(tractor=..., trailer=...)
     readings.tractor.position, .heading, .gyro, .accel        # (T, 3), (T,), (T, 3), (T, 3)
     readings.wheel_speed                                      # (T,) tractor wheel odometry, m/s
+    lead = gnss.simulate_lead_in(rollout_traj, start, readings, key2)  # the frames before a clip
 
 Each unit is rigidly mounted on its body (``GnssImuConfig.tractor_mount`` in the tractor frame,
 ``trailer_mount`` in the trailer frame; unit axes = body axes: x forward, y left, z up). Per frame:
@@ -23,6 +24,11 @@ Wheel odometry (the tractor's, next to its gyro): ``wheel_speed`` (T,) is the re
 speed (the rollout's ``tractor_velocity[:, 0]``) times a per-scene scale error ``1 + s``,
 ``s ~ N(0, wheel_speed_scale_std)`` (default 1 %: tyre radius, load, wear), plus white noise
 ``wheel_speed_std`` (default 0.05 m/s per 10 Hz sample). The scale drawn is ``wheel_speed_scale``.
+
+The lead-in (:func:`simulate_lead_in`): an exported clip is rollout frames ``[start, start + T)``;
+the tractor's odometry over the frames before it is what a truck's CAN bus held before the clip
+began (the export writes it as nuScenes CAN bus messages), drawn so that it joins the clip's
+readings without a step.
 
 Field names match ``dcap_jax.baselines.kalman.GnssImu`` (position, heading, gyro), so the GNSS-IMU
 Kalman baseline reads these directly; ``unit_mounts(config)`` gives its ``T_tractor_gnss`` /
@@ -110,15 +116,21 @@ def _second_derivative(p: jax.Array, dt: float) -> jax.Array:
     return jnp.gradient(v, dt, axis=0)
 
 
-def _unit(T_world_body, omega_body, T_body_unit, key, config: GnssImuConfig, dt: float) -> GnssImuReading:
-    T = T_world_body.shape[0]
+def _true_imu(T_world_body, omega_body, T_body_unit, dt: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A unit's noise-free ``(T_world_unit (T, 4, 4), gyro (T, 3), specific force (T, 3))``."""
     T_world_unit = T_world_body @ T_body_unit
     R = T_world_unit[:, :3, :3]
-    p = T_world_unit[:, :3, 3]
-    a_world = _second_derivative(p, dt)
+    a_world = _second_derivative(T_world_unit[:, :3, 3], dt)
     f_world = a_world + jnp.array([0.0, 0.0, GRAVITY], a_world.dtype)
     f_unit = jnp.einsum("tji,tj->ti", R, f_world)
-    gyro_true = omega_body @ T_body_unit[:3, :3]  # rotate body-frame rates into the unit frame
+    return T_world_unit, omega_body @ T_body_unit[:3, :3], f_unit  # body-frame rates rotated into the unit frame
+
+
+def _unit(T_world_body, omega_body, T_body_unit, key, config: GnssImuConfig, dt: float) -> GnssImuReading:
+    T = T_world_body.shape[0]
+    T_world_unit, gyro_true, f_unit = _true_imu(T_world_body, omega_body, T_body_unit, dt)
+    R = T_world_unit[:, :3, :3]
+    p = T_world_unit[:, :3, 3]
     kp, kh, kg0, kgw, kgn, ka0, kaw, kan = jax.random.split(key, 8)
     n = lambda k, shape: jax.random.normal(k, shape, p.dtype)  # noqa: E731
     gyro_bias = config.gyro_bias_std * n(kg0, (1, 3)) + config.gyro_bias_walk * math.sqrt(dt) * jnp.cumsum(
@@ -159,4 +171,51 @@ def simulate_gnss_imu(trajectory: Trajectory, key: jax.Array, config: GnssImuCon
         trailer=_unit(trajectory.T_world_trailer, trajectory.trailer_angular_velocity, T_tl_unit, k_tl, config, dt),
         wheel_speed=scale * v + config.wheel_speed_std * jax.random.normal(k_noise, v.shape, v.dtype),
         wheel_speed_scale=scale,
+    )
+
+
+@struct.dataclass
+class OdometryLeadIn:
+    """The tractor's odometry over the rollout frames before an exported clip (its CAN bus lead-in)."""
+
+    wheel_speed: jax.Array  # (L,) m/s
+    gyro: jax.Array  # (L, 3) rad/s, tractor unit frame
+    accel: jax.Array  # (L, 3) m/s^2 specific force, tractor unit frame
+
+
+def simulate_lead_in(trajectory: Trajectory, start: int, clip: GnssImuPair, key: jax.Array,
+                     config: GnssImuConfig = GnssImuConfig()) -> OdometryLeadIn:
+    """The tractor's wheel odometry, gyro and accelerometer over rollout frames ``[0, start)``, the
+    ``L = start`` frames before a clip whose readings ``clip`` (:func:`simulate_gnss_imu` of frames
+    ``[start, ...)``) already are.
+
+    ``trajectory``: the rollout from frame 0 through at least ``start + 2`` (the accelerations'
+    central differences reach across the join). The lead-in joins the clip without a step: the
+    same wheel-speed scale, and the IMU biases walk backwards in time from the clip's first-frame
+    biases (a random walk read backwards is one as well), with fresh white noise from ``key``. So
+    the clip's own readings stay exactly those of :func:`simulate_gnss_imu`.
+    """
+    config.validate()
+    n = int(np.shape(trajectory.T_world_tractor)[0])
+    if not (0 <= start and start + 2 <= n and n >= 3):
+        raise ValueError(f"simulate_lead_in: start={start} needs a trajectory of at least max(start + 2, 3) frames, "
+                         f"got {n}")
+    dt = 1.0 / FRAME_RATE_HZ
+    T_tr_unit, _ = unit_mounts(config)
+    _, gyro_true, f_unit = _true_imu(jnp.asarray(trajectory.T_world_tractor),
+                                     jnp.asarray(trajectory.tractor_angular_velocity), T_tr_unit, dt)
+    v = jnp.asarray(trajectory.tractor_velocity)[:start, 0]
+    k_v, k_gw, k_gn, k_aw, k_an = jax.random.split(key, 5)
+    n_ = lambda k, shape: jax.random.normal(k, shape, gyro_true.dtype)  # noqa: E731
+
+    def backwards(bias0, walk, k):
+        steps = walk * math.sqrt(dt) * n_(k, (start, 3))
+        return bias0[None] - jnp.cumsum(steps, axis=0)[::-1]
+
+    gyro_bias = backwards(jnp.asarray(clip.tractor.gyro_bias)[0], config.gyro_bias_walk, k_gw)
+    accel_bias = backwards(jnp.asarray(clip.tractor.accel_bias)[0], config.accel_bias_walk, k_aw)
+    return OdometryLeadIn(
+        wheel_speed=jnp.asarray(clip.wheel_speed_scale) * v + config.wheel_speed_std * n_(k_v, (start,)),
+        gyro=gyro_true[:start] + gyro_bias + config.gyro_std * n_(k_gn, (start, 3)),
+        accel=f_unit[:start] + accel_bias + config.accel_std * n_(k_an, (start, 3)),
     )

@@ -23,7 +23,15 @@ grayscale images at the export's resolution and the tractor's wheel odometry and
     T_front_rear = calib.step(images_t, ego_t, trailer_images_t=gray3, odometry_t=(speed, yaw_rate))
 
 The prior's articulation is then the cue's, its sensitivity still the ego motion's, as in the
-training data (:func:`dcap_jax.truck_inputs.truck_inputs`).
+training data (:func:`dcap_jax.truck_inputs.truck_inputs`). A run trained with
+``data.kinematic_start="lead_in"`` takes an :class:`~dcap_jax.baselines.hitch.OdometryCue` instead,
+fed the odometry since the truck set off (the CAN bus before the first frame), then each frame's::
+
+    cue = runner.lead_in_cue("data/default_colours", trailer_type)
+    calib = load_calibrator("runs/default", geometry=geom, trailer_cue=cue)
+    for speed, yaw_rate in can_bus_before_first_frame:
+        cue.feed(speed, yaw_rate)
+    T_front_rear = calib.step(images_t, ego_t, odometry_t=(speed, yaw_rate))
 
 With ``cold_start="prior"`` the first step of a stream (no history yet) returns the straight truck
 through the lever arms, the workshop calibration, instead of the network's pose.
@@ -42,6 +50,9 @@ from dcap_jax.baselines import hitch
 from dcap_jax.baselines.trailer_vo import TrailerYawCue
 from dcap_jax.models.dcap import DCAP, DCAPConfig, apply_straight_prior, needs_arms
 from dcap_jax.stt4at import geometry
+
+Cue = TrailerYawCue | hitch.OdometryCue
+"""What feeds the prior's articulation: the trailer cameras' cue, or the odometry's alone."""
 
 
 @struct.dataclass
@@ -130,7 +141,7 @@ class DynamicCalibrator:
     """
 
     def __init__(self, model_cfg: DCAPConfig, params, geometry: hitch.HitchGeometry | None = None,
-                 trailer_cue: TrailerYawCue | None = None):
+                 trailer_cue: Cue | None = None):
         model_cfg.validate()
         if needs_arms(model_cfg) and geometry is None:
             raise ValueError(f"pose_head={model_cfg.pose_head!r} / kinematic_prior={model_cfg.kinematic_prior} "
@@ -189,9 +200,12 @@ class DynamicCalibrator:
                 raise ValueError("camera_mask marks every camera missing")
         cue_beta = np.float32(np.nan)
         if self.trailer_cue is not None:
-            if trailer_images_t is None or odometry_t is None or np.shape(odometry_t) != (2,):
+            if self.trailer_cue.needs_images and trailer_images_t is None:
                 raise ValueError("this calibrator's prior starts from its trailer cameras: step needs trailer_images_t "
                                  "(the trailer cameras' grayscale frames) and odometry_t = (speed, yaw_rate)")
+            if odometry_t is None or np.shape(odometry_t) != (2,):
+                raise ValueError("this calibrator's prior follows the tractor's odometry: step needs odometry_t = "
+                                 "(speed, yaw_rate)")
             cue_beta = np.float32(self.trailer_cue.step(trailer_images_t, *odometry_t))
         self.state, pose_enc = calibrator_step(cfg, self.params, self.state, frame, ego, mask, self.truck, cue_beta)
         self.last_pose_enc = np.asarray(pose_enc)
@@ -199,7 +213,7 @@ class DynamicCalibrator:
 
 
 def load_calibrator(run_dir: str, step: int | str = "best", geometry: hitch.HitchGeometry | None = None,
-                    trailer_cue: TrailerYawCue | None = None) -> DynamicCalibrator:
+                    trailer_cue: Cue | None = None) -> DynamicCalibrator:
     """The streaming calibrator of a training run's checkpoint (``"best"``, ``"latest"`` or a step).
 
     The network is rebuilt from the config stored inside the checkpoint, so this needs only the
@@ -214,6 +228,10 @@ def load_calibrator(run_dir: str, step: int | str = "best", geometry: hitch.Hitc
         raise ValueError(f"{run_dir} was trained with data.kinematic_start='trailer_vo_cue' (the cue's travel along "
                          "its own articulation), which the streaming cue does not measure yet; evaluate it with "
                          "experiments.eval")
+    if start == "lead_in" and not isinstance(trailer_cue, hitch.OdometryCue):
+        raise ValueError(f"{run_dir} was trained with data.kinematic_start='lead_in' (the kinematics over the CAN bus "
+                         "lead-in): pass trailer_cue=dcap_jax.baselines.runner.lead_in_cue(<export>, <trailer type>) "
+                         "and feed it the odometry before the first frame")
     if start == "trailer_vo" and trailer_cue is None:
         raise ValueError(f"{run_dir} was trained with data.kinematic_start='trailer_vo': pass trailer_cue="
                          "dcap_jax.baselines.runner.trailer_yaw_cue(<export>, <trailer type>)")

@@ -19,10 +19,12 @@ import numpy as np
 
 from dcap_jax.baselines import hitch
 
-KINEMATIC_STARTS = ("zero", "trailer_vo", "trailer_vo_cue")
+KINEMATIC_STARTS = ("zero", "trailer_vo", "trailer_vo_cue", "lead_in")
 """``"trailer_vo_cue"``: the trailer cameras' cue with the axle's travel along its own articulation
 (:func:`dcap_jax.baselines.runner.measure_trailer_vo` ``travel="cue"``); batch only for now: the
-streaming cue measures with the kinematics' travel."""
+streaming cue measures with the kinematics' travel. ``"lead_in"``: the GNSS-free hitch kinematics
+started before the clip, over the export's CAN bus lead-in
+(:func:`dcap_jax.baselines.runner.lead_in_articulation`; no image, no GNSS)."""
 
 
 def cue_travel(kinematic_start: str) -> str | None:
@@ -43,7 +45,9 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
     ``kinematic_start="trailer_vo"``: ``kin``'s articulation is the trailer cameras' online
     estimate instead (:func:`dcap_jax.baselines.runner.trailer_vo_articulation`, the hitch model
     from the odometry and the start the cameras' yaw implies); the sensitivity stays that of the
-    ego motion.
+    ego motion. ``"lead_in"``: the hitch model from the odometry, started before the clip
+    (:func:`dcap_jax.baselines.runner.lead_in_articulation`), the sensitivity again the ego
+    motion's.
     """
     if kinematic_start not in KINEMATIC_STARTS:
         raise ValueError(f"kinematic_start must be one of {KINEMATIC_STARTS}, got {kinematic_start!r}")
@@ -58,6 +62,8 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
         types = {n: runner.nearest_trailer_type(t, geoms) for n, t in types.items()}
     travel = cue_travel(kinematic_start)
     beta_vo = runner.trailer_vo_articulation(root, travel=travel) if travel else None
+    if kinematic_start == "lead_in":
+        beta_vo = runner.lead_in_articulation(root)
     n = len(index)
     arms = np.zeros((n, 2, 4, 4), np.float32)
     kin = np.zeros((n, 2), np.float32)

@@ -183,6 +183,14 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
                                  cfg.data.train_split, () if measured_geometry else known, beta)
         cue_row = runner.KINEMATICS_VO if travel == "kinematics" else f"{runner.KINEMATICS_VO}, travel along the cue"
         errors[cue_row] = metrics.pose_errors(T_cue, pred["T_gt"])
+    elif cfg.data.kinematic_start == "lead_in":
+        # Likewise: the kinematics over the CAN bus lead-in, what this run's prior is.
+        lead = runner.lead_in_articulation(cfg.data.root)
+        beta = np.array([lead[scene_names[int(i)]][int(f)] for i, f in zip(pred["scene_index"], pred["frame_index"])],
+                        np.float32)
+        T_lead = trailer_vo_poses(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"],
+                                  cfg.data.train_split, () if measured_geometry else known, beta)
+        errors[runner.KINEMATICS_LEAD_IN] = metrics.pose_errors(T_lead, pred["T_gt"])
     errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))

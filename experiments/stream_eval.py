@@ -8,7 +8,9 @@ clip's first frame, the truck's geometry measured on the training split) one fra
 six images as the loader decodes them, the ego motion, and, for a run trained with
 ``data.kinematic_start="trailer_vo"`` (``make train``'s default), the trailer cameras' grayscale
 frames at the export's resolution and the wheel odometry and gyro for its
-:class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` (fitted on the training split). Prints ΔT and
+:class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` (fitted on the training split); for one
+trained with ``data.kinematic_start="lead_in"``, the odometry for its
+:class:`~dcap_jax.baselines.hitch.OdometryCue`, fed the clip's CAN bus lead-in first. Prints ΔT and
 RRA of the streamed poses, the largest difference from the batched model's poses on the same
 frames (what ``experiments.eval`` scores), and the time per frame of the cue and of the whole step;
 writes ``<run>/stream_<split>_<step>.json``.
@@ -36,13 +38,18 @@ log = logging.getLogger("experiments.stream_eval")
 
 
 class _TimedCue:
-    """A :class:`TrailerYawCue` that adds up the seconds its steps take."""
+    """A :class:`TrailerYawCue` or :class:`~dcap_jax.baselines.hitch.OdometryCue` that adds up the
+    seconds its steps take (the lead-in's :meth:`feed` before a clip is not counted)."""
 
-    def __init__(self, cue: trailer_vo.TrailerYawCue):
+    def __init__(self, cue):
         self.cue, self.seconds, self.steps = cue, 0.0, 0
+        self.needs_images = cue.needs_images
 
     def reset(self) -> None:
         self.cue.reset()
+
+    def feed(self, speed, yaw_rate) -> float:
+        return self.cue.feed(speed, yaw_rate)
 
     def step(self, images, speed, yaw_rate) -> float:
         t = time.perf_counter()
@@ -63,6 +70,7 @@ def stream_run(run_dir: str, split: str = "val", step: int | str = "best") -> di
         raise ValueError(f"{run_dir}: data.kinematic_start='trailer_vo_cue' has no streaming cue yet; "
                          "use experiments.eval")
     vo = cfg.data.kinematic_start == "trailer_vo"
+    lead = cfg.data.kinematic_start == "lead_in"
     source = data.make_source(root, split, model_cfg.image_size, truck=truck, ego_motion=cfg.data.ego_motion,
                               kinematic_start=cfg.data.kinematic_start)
     sp = runner.load_split(root, split)
@@ -79,11 +87,14 @@ def stream_run(run_dir: str, split: str = "val", step: int | str = "best") -> di
     for s in tqdm(sp.scenes, desc=f"streaming {split}", unit="clip"):
         if s.trailer_type not in calibs:
             cue = _TimedCue(runner.trailer_yaw_cue(root, s.trailer_type, K=index.K[s.rows[0]][trailer_cams])) \
-                if vo else None
+                if vo else _TimedCue(runner.lead_in_cue(root, s.trailer_type)) if lead else None
             geom = geoms[runner.nearest_trailer_type(s.trailer_type, geoms)] if truck else None
             calibs[s.trailer_type] = DynamicCalibrator(model_cfg, params, geom, cue), cue
         calib, cue = calibs[s.trailer_type]
         calib.reset()
+        if lead:  # the CAN bus since the truck set off, before the clip's first image
+            for v, w in zip(s.lead_speed, s.lead_yaw_rate):
+                cue.feed(float(v), float(w))
         for f, g in enumerate(s.rows):
             sample = source[sample_of[int(g)]]
             images = sample["images"][-1].astype(np.float32) / 255.0
@@ -91,6 +102,8 @@ def stream_run(run_dir: str, split: str = "val", step: int | str = "best") -> di
             if vo:
                 extra = {"trailer_images_t": [trailer_vo.read_gray(p) for p in index.image_paths[g][trailer_cams]],
                          "odometry_t": (float(s.speed[f]), float(s.yaw_rate[f]))}
+            elif lead:
+                extra = {"odometry_t": (float(s.speed[f]), float(s.yaw_rate[f]))}
             t = time.perf_counter()
             T_stream.append(calib.step(images, sample["ego_motion"][-1], **extra))
             seconds += time.perf_counter() - t
@@ -112,7 +125,7 @@ def stream_run(run_dir: str, split: str = "val", step: int | str = "best") -> di
                  "dCAP, batched": metrics.summarize(metrics.pose_errors(T_batch, T_gt))},
         "max_dt_m": float(diff["dT"].max()), "max_rot_rad": float(diff["rra_rad"].max()),
         "ms_per_frame": 1e3 * seconds / len(rows_done),
-        "cue_ms_per_frame": 1e3 * cue_seconds / len(rows_done) if vo else None,
+        "cue_ms_per_frame": 1e3 * cue_seconds / len(rows_done) if vo or lead else None,
     }
     ckpt.write_json_atomic(f"{run_dir}/stream_{split}_{step}.json", result)
     return result

@@ -6,6 +6,8 @@ Layout under ``root``::
     samples/<scene>/tables.json     that scene's records (written last; the folder appears by rename)
     samples/<scene>/dense.npz       optional (``--dense``): per-pixel depth, class and instance of every
                                     camera image (:data:`DENSE_FIELDS`, docs/dataset.md)
+    can_bus/<scene>_<message>.json  the tractor's CAN bus from the rollout's first frame through the clip's
+                                    last (``schema.CAN_BUS_MESSAGES``), the layout of nuScenes' CAN bus expansion
     maps/<town>/<layer>.png         semantic layers at MAP_RESOLUTION m/px, origin at the bottom-left
     maps/<town>/meta.json
     <version>/<table>.json          the 13 nuScenes tables plus EXTRA_TABLES (built by ``finalize``)
@@ -135,6 +137,7 @@ class SceneInput:
     world_offset: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))  # (3,) added to global positions
     dense: Mapping[str, np.ndarray] | None = None  # DENSE_FIELDS -> (T, S, H, W), written to dense.npz when given
     rig: str = "paper"
+    can_bus: Mapping[str, np.ndarray] | None = None  # CAN_BUS_FIELDS, written to can_bus/ when given
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +169,7 @@ def scene_from_trajectory(
     map_name: str = "",
     world_offset: np.ndarray | None = None,
     dense: Mapping[str, np.ndarray] | None = None,
+    can_bus: Mapping[str, np.ndarray] | None = None,
 ) -> SceneInput:
     """Adapt one rollout (:class:`types.Trajectory`, ``(T, ...)`` leaves) and its sensors to the exporter."""
     return SceneInput(
@@ -178,7 +182,7 @@ def scene_from_trajectory(
         K=_f64(rig.K), images=np.asarray(images), T_tractor_lidar=_f64(T_tractor_lidar), lidar=list(lidar),
         gnss=gnss, agents=agents, map_name=map_name,
         world_offset=np.zeros(3) if world_offset is None else _f64(world_offset), dense=dense,
-        rig=rig.layout,
+        rig=rig.layout, can_bus=can_bus,
     )
 
 
@@ -215,6 +219,42 @@ def scene_timestamps(index: int, time: np.ndarray) -> np.ndarray:
     return BASE_TIMESTAMP_US + index * SCENE_TIMESTAMP_STRIDE_US + np.round(_f64(time) * 1e6).astype(np.int64)
 
 
+CAN_BUS_FIELDS = ("time", "wheel_speed", "gyro", "accel")
+"""``SceneInput.can_bus``: ``time (M,)`` s on the clip's time axis (negative before it), ``wheel_speed
+(M,)`` m/s, ``gyro (M, 3)`` rad/s and ``accel (M, 3)`` m/s^2 of the tractor unit."""
+
+
+def _validate_can_bus(s: SceneInput) -> None:
+    if set(s.can_bus) != set(CAN_BUS_FIELDS):
+        raise ValueError(f"scene {s.name}: can_bus needs the fields {list(CAN_BUS_FIELDS)}, got {sorted(s.can_bus)}")
+    t = _f64(s.can_bus["time"])
+    M = t.shape[0] if t.ndim == 1 else -1
+    for k, shape in (("wheel_speed", (M,)), ("gyro", (M, 3)), ("accel", (M, 3))):
+        if np.shape(s.can_bus[k]) != shape:
+            raise ValueError(f"scene {s.name}: can_bus {k} has shape {np.shape(s.can_bus[k])}, expected {shape}")
+    if M < 1 or np.any(np.diff(t) <= 0):
+        raise ValueError(f"scene {s.name}: can_bus time must be non-empty and strictly increasing")
+    if not np.all(np.isin(np.round(_f64(s.time) * 1e6), np.round(t * 1e6))):
+        raise ValueError(f"scene {s.name}: can_bus time must hold every frame of the clip")
+
+
+def write_can_bus(root: str, scene: SceneInput) -> None:
+    """Write ``scene.can_bus`` as ``schema.CAN_BUS_MESSAGES`` under ``root/can_bus`` (each file atomically)."""
+    cb = scene.can_bus
+    utime = [int(u) for u in scene_timestamps(scene.index, cb["time"])]
+    speed_kmh, yaw_deg = _f64(cb["wheel_speed"]) * 3.6, np.degrees(_f64(cb["gyro"])[:, 2])
+    gyro, accel = _f64(cb["gyro"]), _f64(cb["accel"])
+    records = {
+        "vehicle_monitor": [{"utime": u, "vehicle_speed": float(v), "yaw_rate": float(w)}
+                            for u, v, w in zip(utime, speed_kmh, yaw_deg)],
+        "ms_imu": [{"utime": u, "rotation_rate": g.tolist(), "linear_accel": a.tolist()}
+                   for u, g, a in zip(utime, gyro, accel)],
+    }
+    os.makedirs(os.path.join(root, schema.CAN_BUS_DIR), exist_ok=True)
+    for message, recs in records.items():
+        _atomic_write_json(os.path.join(root, schema.CAN_BUS_DIR, f"{scene.name}_{message}.json"), recs)
+
+
 def _validate_input(s: SceneInput) -> None:
     T = s.time.shape[0]
     try:
@@ -242,6 +282,8 @@ def _validate_input(s: SceneInput) -> None:
         raise ValueError(f"scene {s.name}: time must be non-empty and strictly increasing")
     if np.any((s.maneuver < 0) | (s.maneuver >= len(s.maneuver_names))):
         raise ValueError(f"scene {s.name}: maneuver index outside maneuver_names")
+    if s.can_bus is not None:
+        _validate_can_bus(s)
     if s.dense is not None:
         if set(s.dense) != set(DENSE_FIELDS):
             raise ValueError(f"scene {s.name}: dense needs the fields {sorted(DENSE_FIELDS)}, got {sorted(s.dense)}")
@@ -414,6 +456,9 @@ def write_scene(root: str, scene: SceneInput, jpeg_quality: int = 92) -> str:
         "meta": {"name": scene.name, "index": scene.index, "town": scene.town, "frames": T, "rig": scene.rig},
         "tables": t,
     })
+    if scene.can_bus is not None:
+        # Before the scene's folder appears: a complete scene always has its CAN bus.
+        write_can_bus(root, scene)
     if os.path.isdir(final):
         shutil.rmtree(final)
     os.rename(tmp, final)

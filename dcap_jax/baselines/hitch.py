@@ -161,6 +161,18 @@ def steady_state_start(speed0: jax.Array, yaw_rate0: jax.Array, geom: HitchGeome
     return shrink * jnp.where(jnp.isfinite(ss), ss, 0.0)
 
 
+def lead_in_start(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, shrink: float | jax.Array,
+                  dt: float = 0.1) -> jax.Array:
+    """A clip's start articulation from the odometry before it: the hitch model integrated over
+    ``speed (L + 1,)`` and ``yaw_rate (L + 1,)``, the ``L`` lead-in samples (a CAN bus's records
+    before the clip) and the clip's first, from :func:`steady_state_start` at the lead-in's first
+    sample. The trailer forgets that start over about ``L2`` of travel, so a lead-in of a few
+    trailer lengths gives the start the odometry's errors allow (``L = 0``: the steady-state
+    start of the clip's first sample)."""
+    beta0 = steady_state_start(speed[0], yaw_rate[0], geom, shrink)
+    return hitch_kinematics(speed, yaw_rate, geom, dt=dt, beta0=beta0)[-1]
+
+
 def articulation_step(beta: jax.Array, ego_motion: jax.Array, hitch_offset: jax.Array,
                       trailer_wheelbase: jax.Array) -> jax.Array:
     """Articulation one frame later, given the tractor's motion over that frame.
@@ -366,3 +378,49 @@ def start_from_trailer_yaw(speed: jax.Array, yaw_rate: jax.Array, dyaw_trailer: 
     _, (beta, start) = jax.lax.scan(step, state, (odometry, dyaw_trailer, meas_std))
     # Frame 0's start is the articulation the prior picks: every candidate is still at its start.
     return jnp.concatenate([beta0[None], beta]), jnp.concatenate([beta0[None], start])
+
+
+_steady_state_start_jit = jax.jit(steady_state_start)
+_kinematics_step_jit = jax.jit(hitch_kinematics_step, static_argnames="dt")
+
+
+class OdometryCue:
+    """The GNSS-free hitch kinematics online, over every odometry sample since the truck set off:
+    the streaming form of :func:`dcap_jax.baselines.runner.lead_in_kinematics` (the row "Hitch
+    kinematics over the lead-in"), step for step the same computation. :meth:`feed` each CAN bus
+    record before the first image (the lead-in), then :meth:`step` each frame; the first sample
+    starts at ``shrink`` times its steady state (:func:`steady_state_start`), each further one is
+    one step of :func:`hitch_kinematics_step`. A cue for
+    :class:`dcap_jax.calibrator.DynamicCalibrator` (``trailer_cue``) that reads no image
+    (``needs_images`` False). Build one from an export with
+    :func:`dcap_jax.baselines.runner.lead_in_cue`."""
+
+    needs_images = False
+
+    def __init__(self, geometry: HitchGeometry, shrink: float = 0.0, dt: float = 0.1):
+        if not (np.isfinite(shrink) and np.isfinite(dt) and dt > 0):
+            raise ValueError(f"OdometryCue: shrink must be finite and dt > 0, got {shrink!r} and {dt!r}")
+        self.geometry, self.shrink, self.dt = geometry, float(shrink), float(dt)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the drive (the truck set off again, or the trailer was re-hitched)."""
+        self._prev: tuple[jax.Array, jax.Array, jax.Array] | None = None  # (beta, speed, yaw rate)
+
+    def feed(self, speed: float, yaw_rate: float) -> float:
+        """One odometry sample (wheel speed m/s, gyro yaw rate rad/s, at ``dt`` after the last) ->
+        the articulation (rad) at it."""
+        if not (np.isfinite(speed) and np.isfinite(yaw_rate)):
+            raise ValueError(f"OdometryCue: speed and yaw_rate must be finite, got {speed!r} and {yaw_rate!r}")
+        v, w = jnp.float32(speed), jnp.float32(yaw_rate)
+        if self._prev is None:
+            beta = _steady_state_start_jit(v, w, self.geometry, jnp.float32(self.shrink))
+        else:
+            b, v0, w0 = self._prev
+            beta = _kinematics_step_jit(b, v0, w0, v, w, self.geometry, dt=self.dt)
+        self._prev = (beta, v, w)
+        return float(beta)
+
+    def step(self, images, speed: float, yaw_rate: float) -> float:
+        """A frame: ``images`` is ignored (this cue reads none), the odometry as in :meth:`feed`."""
+        return self.feed(speed, yaw_rate)

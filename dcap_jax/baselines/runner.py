@@ -55,6 +55,9 @@ KINEMATICS = "Hitch kinematics (odometry)"
 KINEMATICS_GNSS = "Hitch kinematics + GNSS bearing"
 KINEMATICS_IDEAL = "Hitch kinematics (noise-free odometry)"
 KINEMATICS_NO_GNSS = "Hitch kinematics (odometry, no GNSS)"
+KINEMATICS_LEAD_IN = "Hitch kinematics over the lead-in (odometry, no GNSS)"
+"""Row of :func:`lead_in_kinematics`: the GNSS-free kinematics started before the clip, on exports
+with a CAN bus lead-in (``run_baselines`` adds it where every scene has one)."""
 KINEMATICS_VO = "Hitch kinematics + trailer-camera yaw (vision, no GNSS)"
 """Row of :func:`trailer_vo_baseline`: it reads images, so it is not one of :data:`BASELINES`."""
 BASELINES = (STATIC, KF, GNSS_HITCH, KINEMATICS, KINEMATICS_NO_GNSS, KINEMATICS_GNSS)
@@ -82,6 +85,10 @@ class SceneData:
     trailer: kalman.GnssImu | None
     geometry: hitch.HitchGeometry
     num_cams: int
+    # The tractor's odometry before the clip (the CAN bus lead-in), (L,) each; None where the export
+    # has no CAN bus. L is 0 for a clip that starts at the rollout's first frame.
+    lead_speed: np.ndarray | None = None  # m/s
+    lead_yaw_rate: np.ndarray | None = None  # rad/s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,6 +310,8 @@ def load_split(root: str, split: str = "val") -> Split:
         raise ValueError(f"{root}: no training scene has trailer type(s) {unseen}: the baselines' truck geometry "
                          "is measured on training scenes only")
 
+    from dcap_jax.stt4at import reader
+
     scenes = []
     wheel = _wheel_speed(tables)
     for name in wanted:
@@ -322,6 +331,8 @@ def load_split(root: str, split: str = "val") -> Split:
             speed = np.asarray(measured, np.float64)
         tractor = units["tractor"]
         yaw_rate = np.asarray(tractor.gyro)[:, 2] if tractor is not None else yaw_rate_true
+        can = reader.can_bus_odometry(root, name)
+        before = None if can is None else can["utime"] < index.timestamp[rows[0]]
         scenes.append(SceneData(
             name=name, trailer_type=trailer_type(name), rows=rows, dt=dt,
             T_front_rear=index.T_front_rear[rows], articulation=index.articulation[rows],
@@ -329,6 +340,8 @@ def load_split(root: str, split: str = "val") -> Split:
             speed=speed, yaw_rate=yaw_rate, speed_true=speed_true, yaw_rate_true=yaw_rate_true,
             tractor=units["tractor"], trailer=units["trailer"],
             geometry=geoms[trailer_type(name)], num_cams=int(index.image_paths.shape[1]),
+            lead_speed=None if can is None else can["speed"][before],
+            lead_yaw_rate=None if can is None else can["yaw_rate"][before],
         ))
     return Split(root=root, name=split, scenes=tuple(scenes), index=index)
 
@@ -462,18 +475,45 @@ def scene_baselines(scene: SceneData, T_static: np.ndarray, start_shrink: float 
 
 def run_baselines(split: Split, T_static: dict[str, np.ndarray] | np.ndarray,
                   start_shrink: float = 0.0) -> dict[str, np.ndarray]:
-    """:func:`scene_baselines` over every scene, concatenated: ``{row name (TABLE_ROWS): (N, 4, 4)}``.
+    """:func:`scene_baselines` over every scene, concatenated: ``{row name (TABLE_ROWS): (N, 4, 4)}``,
+    and :data:`KINEMATICS_LEAD_IN` where every scene has a CAN bus lead-in.
 
     ``T_static``: one ``(4, 4)`` or ``{trailer type: (4, 4)}`` (:func:`static_per_trailer_type`);
-    ``start_shrink``: the GNSS-free row's start (:func:`fit_start_shrink` on the training split).
+    ``start_shrink``: the GNSS-free rows' start (:func:`fit_start_shrink` on the training split).
     """
     per_scene = []
+    lead = all(has_lead_in(s) for s in split.scenes)
     for s in split.scenes:
         Ts = T_static if isinstance(T_static, np.ndarray) else T_static.get(s.trailer_type)
         if Ts is None:
             raise ValueError(f"no static calibration for trailer type {s.trailer_type!r} (scene {s.name})")
-        per_scene.append(scene_baselines(s, Ts, start_shrink))
-    return {k: np.concatenate([p[k] for p in per_scene]) for k in TABLE_ROWS}
+        out = scene_baselines(s, Ts, start_shrink)
+        if lead:
+            out[KINEMATICS_LEAD_IN] = np.asarray(hitch.front_rear_from_articulation(
+                jnp.asarray(lead_in_kinematics(s, start_shrink), jnp.float32), s.geometry), np.float64)
+        per_scene.append(out)
+    rows = TABLE_ROWS + ((KINEMATICS_LEAD_IN,) if lead else ())
+    return {k: np.concatenate([p[k] for p in per_scene]) for k in rows}
+
+
+def has_lead_in(s: SceneData) -> bool:
+    """Whether the scene's export holds its odometry before the clip (a CAN bus lead-in)."""
+    return s.lead_speed is not None and s.lead_yaw_rate is not None
+
+
+def lead_in_kinematics(s: SceneData, start_shrink: float) -> np.ndarray:
+    """``(T,)`` rad: the GNSS-free hitch kinematics over the clip from the start its CAN bus lead-in
+    gives (:func:`hitch.lead_in_start`, the lead-in's own start at ``start_shrink`` times the steady
+    state). Vision-free and GNSS-free: the odometry a truck's bus has held since it set off.
+    Raises ValueError for a scene without a lead-in."""
+    if not has_lead_in(s):
+        raise ValueError(f"scene {s.name}: the export has no CAN bus lead-in (can_bus/{s.name}_vehicle_monitor.json); "
+                         "regenerate it with the current generator")
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    v = f32(np.concatenate([s.lead_speed, s.speed[:1]]))
+    w = f32(np.concatenate([s.lead_yaw_rate, s.yaw_rate[:1]]))
+    beta0 = _lead_in_start_jit(v, w, s.geometry, f32(start_shrink), dt=s.dt)
+    return np.asarray(_kinematics_jit(f32(s.speed), f32(s.yaw_rate), s.geometry, dt=s.dt, beta0=beta0), np.float64)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -666,6 +706,7 @@ def true_trailer_yaw_increments(split: Split, scene: SceneData) -> np.ndarray:
 
 _vo_jit = jax.jit(hitch.start_from_trailer_yaw, static_argnames=("dt", "grid"))
 _kinematics_jit = jax.jit(hitch.hitch_kinematics, static_argnames="dt")
+_lead_in_start_jit = jax.jit(hitch.lead_in_start, static_argnames="dt")
 
 
 def _vo_inputs(s: SceneData, per_camera: np.ndarray, combined: np.ndarray | None = None):
@@ -796,6 +837,19 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: st
 _ARTICULATIONS: dict[tuple[str, str, str], tuple[tuple, dict[str, np.ndarray]]] = {}
 
 
+def lead_in_articulation(root: str) -> dict[str, np.ndarray]:
+    """``{scene: (T,)}``: :func:`lead_in_kinematics` of every scene of the export at ``root`` (train,
+    val and test), its lead-in's start at the training split's :func:`fit_start_shrink`. Raises
+    ValueError, naming the file, for an export without a CAN bus lead-in."""
+    from dcap_jax import data
+
+    with jax.default_device(jax.devices("cpu")[0]):
+        train = load_split(root, "train")
+        others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
+        shrink = fit_start_shrink(train)
+        return {s.name: lead_in_kinematics(s, shrink) for sp in (train, *others) for s in sp.scenes}
+
+
 def _articulation_stamp(root: str, cache: str) -> tuple:
     """What :func:`trailer_vo_articulation` reads that may change: the export's splits file and its
     increments' cache files (name, size, modification time)."""
@@ -824,6 +878,16 @@ def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE,
     known = trailer_type if trailer_type in mounts else nearest_trailer_type(trailer_type, mounts)
     K = train.index.K[0][list(rig.TRAILER_CAMS)] if K is None else K
     return trailer_vo.TrailerYawCue(K, mounts[known], geoms[known], fit, dt=train.scenes[0].dt)
+
+
+def lead_in_cue(root: str, trailer_type: str) -> hitch.OdometryCue:
+    """The online :class:`~dcap_jax.baselines.hitch.OdometryCue` of :func:`lead_in_articulation` for
+    a truck of ``trailer_type`` (the nearest known type stands in for one training lacks): its
+    geometry and start shrink from the training split of the export at ``root``."""
+    train = load_split(root, "train")
+    geoms = {s.trailer_type: s.geometry for s in train.scenes}
+    known = trailer_type if trailer_type in geoms else nearest_trailer_type(trailer_type, geoms)
+    return hitch.OdometryCue(geoms[known], fit_start_shrink(train), dt=train.scenes[0].dt)
 
 
 def _trailer_vo_beta(s: SceneData, per_camera: np.ndarray, fit: TrailerVOFit,

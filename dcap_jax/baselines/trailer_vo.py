@@ -459,6 +459,8 @@ class TrailerYawCue:
     ``travel="kinematics"``); the second measurement of ``travel="cue"`` is batch only.
     """
 
+    needs_images = True
+
     def __init__(self, K, T_trailer_cam, geometry: hitch.HitchGeometry, fit: TrailerVOFit,
                  cfg: VOConfig = VOConfig(), dt: float = 0.1):
         cfg.validate()

@@ -231,3 +231,26 @@ def odometry_ego_motion(root: str, index: FrameIndex, version: str | None = None
     dist = 0.5 * (v + v[prev]) * dt
     dyaw = 0.5 * (w + w[prev]) * dt
     return np.stack([dist * np.cos(0.5 * dyaw), dist * np.sin(0.5 * dyaw), dyaw], -1)
+
+
+def can_bus_odometry(root: str, scene_name: str) -> dict[str, np.ndarray] | None:
+    """The tractor's odometry from the export's CAN bus (``schema.CAN_BUS_MESSAGES``: the
+    ``vehicle_monitor`` records of ``can_bus/<scene>_vehicle_monitor.json``): ``{"utime": (M,) int64
+    us, "speed": (M,) m/s, "yaw_rate": (M,) rad/s}`` from the rollout's first frame through the
+    clip's last, in time order. None where the export has no CAN bus for the scene (one written
+    before the lead-in was exported); raises ValueError naming the file if it cannot be read."""
+    path = os.path.join(root, schema.CAN_BUS_DIR, f"{scene_name}_vehicle_monitor.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            recs = json.load(f)
+        utime = np.array([int(r["utime"]) for r in recs], np.int64)
+        speed = np.array([float(r["vehicle_speed"]) for r in recs], np.float64) / 3.6  # km/h
+        yaw_rate = np.radians(np.array([float(r["yaw_rate"]) for r in recs], np.float64))  # deg/s
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a list of vehicle_monitor records with utime, vehicle_speed and yaw_rate "
+                         f"({type(e).__name__}: {e})") from None
+    if utime.size == 0 or np.any(np.diff(utime) <= 0):
+        raise ValueError(f"{path}: the records' utime must be non-empty and strictly increasing")
+    return {"utime": utime, "speed": speed, "yaw_rate": yaw_rate}

@@ -49,6 +49,20 @@ EXTRA_TABLES: tuple[str, ...] = ("trailer_pose", "gnss_imu", "maneuver", "map_la
 
 ALL_TABLES = NUSCENES_TABLES + EXTRA_TABLES
 
+CAN_BUS_DIR = "can_bus"
+CAN_BUS_MESSAGES: dict[str, tuple[str, ...]] = {
+    "vehicle_monitor": ("utime", "vehicle_speed", "yaw_rate"),
+    "ms_imu": ("utime", "rotation_rate", "linear_accel"),
+}
+"""The CAN bus messages written per scene (``can_bus/<scene>_<message>.json``, a list of records with
+these keys), in the units of nuScenes' CAN bus expansion, so its devkit API
+(``nuscenes.can_bus.can_bus_api.NuScenesCanBus(dataroot=root).get_messages(scene, message)``)
+reads them: ``vehicle_monitor`` the wheel odometry's ``vehicle_speed`` (km/h) and the gyro's
+``yaw_rate`` (deg/s); ``ms_imu`` the tractor unit's ``rotation_rate`` (rad/s) and ``linear_accel``
+(m/s^2, specific force), x forward, y left, z up. One record per 10 Hz frame, from the rollout's
+first frame: the records before the scene's first sample are the lead-in, what the truck's bus held
+before the clip began; those inside it equal the ``gnss_imu`` records of unit ``tractor``."""
+
 
 QUAT_TOL = 1e-6
 # cos(60 deg): a vehicle or box tilted more than this, or a camera whose "down" axis points up,

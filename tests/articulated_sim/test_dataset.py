@@ -306,7 +306,15 @@ def test_generator_bytes_do_not_depend_on_the_worker_count(tmp_path):
     town = dict(zip(fi.scene_names, [fi.town[fi.scene_index == k][0] for k in range(len(fi.scene_names))]))
     assert test and {town[n] for n in test} == set(held)
     assert not {town[n] for n in train + val} & set(held)
-    # Wheel odometry is exported next to the tractor's gyro.
+    # Wheel odometry is exported next to the tractor's gyro, and on the CAN bus from the rollout's
+    # first frame (these clips start there: no lead-in), the same readings.
     gi = reader.load_tables(one)["gnss_imu"]
     assert all(("wheel_speed" in r) == (r["unit"] == "tractor") for r in gi)
+    for k, name in enumerate(fi.scene_names):
+        bus = reader.can_bus_odometry(one, name)
+        rows = np.flatnonzero(fi.scene_index == k)
+        tractor = {r["timestamp"]: r for r in gi if r["unit"] == "tractor"}
+        assert bus["utime"].tolist() == fi.timestamp[rows].tolist()
+        np.testing.assert_allclose(bus["speed"], [tractor[t]["wheel_speed"] for t in fi.timestamp[rows]], rtol=1e-12)
+        np.testing.assert_allclose(bus["yaw_rate"], [tractor[t]["gyro"][2] for t in fi.timestamp[rows]], rtol=1e-12)
     assert not os.path.exists(os.path.join(one, ".incomplete"))

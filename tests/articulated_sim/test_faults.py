@@ -81,7 +81,22 @@ def test_multipath_and_odometry_scale(export_root, tmp_path):
         for f, tok in enumerate(toks[scene]):
             d = np.subtract(faulted[(tok, unit)]["position"], clean[(tok, unit)]["position"])
             np.testing.assert_allclose(d, plan["offset"] if a <= f < b else 0.0, atol=1e-9)
-    od = faults.apply_fault(export_root, str(tmp_path / "od"), "odometry_scale", seed=1, split="all")
+    # A CAN bus on one scene (its lead-in included) is scaled with the wheel speed; the source's stays.
+    bus = os.path.join(export_root, "can_bus", "scene-0001_vehicle_monitor.json")
+    os.makedirs(os.path.dirname(bus), exist_ok=True)
+    with open(bus, "w") as f:
+        json.dump([{"utime": 1, "vehicle_speed": 18.0, "yaw_rate": 1.0}, {"utime": 2, "vehicle_speed": 36.0,
+                                                                           "yaw_rate": 2.0}], f)
+    try:
+        od = faults.apply_fault(export_root, str(tmp_path / "od"), "odometry_scale", seed=1, split="all")
+        assert reader.can_bus_odometry(export_root, "scene-0001")["speed"].tolist() == [5.0, 10.0]
+    finally:  # the module's export stays as the other tests expect it
+        os.unlink(bus)
+        os.rmdir(os.path.dirname(bus))
+    scaled = reader.can_bus_odometry(str(tmp_path / "od"), "scene-0001")
+    np.testing.assert_allclose(scaled["speed"], [5.0 * od["scenes"]["scene-0001"]["scale"],
+                                                 10.0 * od["scenes"]["scene-0001"]["scale"]])
+    np.testing.assert_allclose(scaled["yaw_rate"], np.radians([1.0, 2.0]))
     faulted = _gnss(str(tmp_path / "od"))
     index = reader.load_frame_index(export_root, check=False)
     for si, scene in enumerate(index.scene_names):

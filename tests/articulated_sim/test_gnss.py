@@ -112,3 +112,43 @@ def test_jit_and_bad_input(circle):
         gnss.simulate_gnss_imu(circle, jax.random.key(0), gnss.GnssImuConfig(heading_std=-1.0))
     with pytest.raises(ValueError, match="3 frames"):
         gnss.simulate_gnss_imu(jax.tree.map(lambda x: x[:2], circle), jax.random.key(0))
+
+
+def test_lead_in_joins_the_clip_and_leaves_its_readings_alone(circle):
+    """The lead-in before a clip: noise-free it is the true odometry; noisy, its biases walk back
+    from the clip's first-frame biases (no step at the join, the walk's size per second) and its
+    wheel speed carries the clip's scale error. The clip's readings are what they were."""
+    start, key = 120, jax.random.key(3)
+    clip_traj = jax.tree.map(lambda x: x[start:], circle)
+    quiet = gnss.GnssImuConfig().noiseless()
+    clip = gnss.simulate_gnss_imu(clip_traj, key, quiet)
+    lead = gnss.simulate_lead_in(circle, start, clip, jax.random.key(4), quiet)
+    assert lead.wheel_speed.shape == (start,) and lead.gyro.shape == lead.accel.shape == (start, 3)
+    np.testing.assert_allclose(np.asarray(lead.wheel_speed), np.asarray(circle.tractor_velocity)[:start, 0], atol=1e-6)
+    full = gnss.simulate_gnss_imu(circle, key, quiet)
+    np.testing.assert_allclose(np.asarray(lead.gyro), np.asarray(full.tractor.gyro)[:start], atol=1e-6)
+    # Central differences across the join: the lead-in's last accelerations are interior ones.
+    np.testing.assert_allclose(np.asarray(lead.accel)[1:], np.asarray(full.tractor.accel)[1:start], atol=1e-4)
+
+    cfg = gnss.GnssImuConfig(gyro_bias_walk=1e-3)
+    keys = jax.random.split(jax.random.key(5), 300)
+    clips = jax.vmap(lambda k: gnss.simulate_gnss_imu(clip_traj, k, cfg))(keys)
+    leads = [gnss.simulate_lead_in(circle, start, jax.tree.map(lambda x: x[i], clips), jax.random.fold_in(k, 1), cfg)
+             for i, k in enumerate(keys[:60])]
+    true_w = np.asarray(full.tractor.gyro)[:start, 2]
+    bias = np.stack([np.asarray(ld.gyro)[:, 2] - true_w for ld in leads])  # (seeds, start) bias + white noise
+    b0 = np.asarray(clips.tractor.gyro_bias)[:60, 0, 2]
+    span = start / 10.0
+    assert np.std(bias[:, -1] - b0) == pytest.approx(math.hypot(cfg.gyro_bias_walk * math.sqrt(0.1), cfg.gyro_std),
+                                                     rel=0.3)
+    assert np.std(bias[:, 0] - b0) == pytest.approx(math.hypot(cfg.gyro_bias_walk * math.sqrt(span), cfg.gyro_std),
+                                                    rel=0.3)
+    scale = np.asarray(clips.wheel_speed_scale)[:60]
+    v = np.asarray(circle.tractor_velocity)[:start, 0]
+    resid = np.stack([np.asarray(ld.wheel_speed) for ld in leads]) - scale[:, None] * v
+    assert np.std(resid) == pytest.approx(cfg.wheel_speed_std, rel=0.1)
+
+    empty = gnss.simulate_lead_in(circle, 0, clip, jax.random.key(4), quiet)
+    assert empty.wheel_speed.shape == (0,) and empty.gyro.shape == (0, 3)
+    with pytest.raises(ValueError, match="start=249"):
+        gnss.simulate_lead_in(circle, 249, clip, jax.random.key(4))

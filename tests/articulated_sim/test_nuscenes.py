@@ -405,3 +405,49 @@ def test_bad_scene_input_is_rejected_before_writing(tmp_path):
     with pytest.raises(ValueError, match="nuScenes category"):
         export.write_scene(str(tmp_path), export.scene_from_trajectory(**kwargs))
     assert export.complete_scenes(str(tmp_path)) == []
+
+
+def test_can_bus_lead_in_is_written_in_the_devkits_layout(tmp_path):
+    """The CAN bus: the devkit's CAN bus API reads both messages in its units, the reader gets the
+    odometry back (lead-in records before the scene's first sample), and a malformed one is
+    refused before anything is written."""
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+
+    from dcap_jax.stt4at import reader
+
+    traj, rig = synthetic.synthetic_trajectory(num_frames=3)
+    rng = np.random.default_rng(0)
+    t = np.concatenate([[-0.2, -0.1], np.asarray(traj.time, np.float64)])
+    can = {"time": t, "wheel_speed": rng.uniform(4, 6, 5), "gyro": rng.normal(0, 0.1, (5, 3)),
+           "accel": rng.normal(0, 1, (5, 3))}
+    kwargs = dict(name="scene-0002", index=2, town="Synthetic", trailer_type="dry_van", traj=traj, rig=rig,
+                  images=synthetic.synthetic_images(3, rig.width, rig.height), lidar=[np.zeros((0, 4))] * 3,
+                  T_tractor_lidar=T_TRACTOR_LIDAR, gnss={}, maneuver_names=synthetic.MANEUVER_NAMES)
+    root = str(tmp_path / "out")
+    for bad, match in (({**can, "gyro": can["gyro"][:, :2]}, "can_bus gyro"),
+                       ({**can, "time": t[:4]}, "can_bus wheel_speed"),
+                       ({**can, "time": t - 0.05}, "every frame of the clip"),
+                       ({k: v for k, v in can.items() if k != "accel"}, "can_bus needs")):
+        with pytest.raises(ValueError, match=match):
+            export.write_scene(root, export.scene_from_trajectory(**kwargs, can_bus=bad))
+    assert not os.path.exists(os.path.join(root, "can_bus"))
+    export.write_scene(root, export.scene_from_trajectory(**kwargs, can_bus=can))
+
+    bus = NuScenesCanBus(dataroot=root)
+    vm = bus.get_messages("scene-0002", "vehicle_monitor")
+    imu = bus.get_messages("scene-0002", "ms_imu")
+    assert len(vm) == len(imu) == 5
+    np.testing.assert_allclose([m["vehicle_speed"] for m in vm], can["wheel_speed"] * 3.6)
+    np.testing.assert_allclose([m["yaw_rate"] for m in vm], np.degrees(can["gyro"][:, 2]))
+    np.testing.assert_allclose([m["rotation_rate"] for m in imu], can["gyro"])
+    np.testing.assert_allclose([m["linear_accel"] for m in imu], can["accel"])
+    ts = export.scene_timestamps(2, np.asarray(traj.time))
+    assert [m["utime"] for m in vm][2:] == ts.tolist() and vm[1]["utime"] == ts[0] - 100_000
+    got = reader.can_bus_odometry(root, "scene-0002")
+    np.testing.assert_allclose(got["speed"], can["wheel_speed"])
+    np.testing.assert_allclose(got["yaw_rate"], can["gyro"][:, 2])
+    assert reader.can_bus_odometry(root, "scene-0001") is None
+    with open(os.path.join(root, "can_bus", "scene-0002_vehicle_monitor.json"), "w") as f:
+        f.write('[{"utime": 1}]')
+    with pytest.raises(ValueError, match="scene-0002_vehicle_monitor.json.*vehicle_speed"):
+        reader.can_bus_odometry(root, "scene-0002")

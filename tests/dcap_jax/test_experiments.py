@@ -654,6 +654,9 @@ def test_kinematic_start_from_the_trailer_cameras_replaces_the_prior_only(export
     cfg = configs.TrainConfig(data=configs.DataConfig(kinematic_start="trailer_vo_cue"))
     with pytest.raises(ValueError, match="trailer_vo_cue.*streaming cue does not measure"):
         calibrator.load_calibrator("runs/some_run", trailer_cue=object())
+    cfg = configs.TrainConfig(data=configs.DataConfig(kinematic_start="lead_in"))
+    with pytest.raises(ValueError, match="kinematic_start='lead_in'.*lead_in_cue"):
+        calibrator.load_calibrator("runs/some_run", trailer_cue=object())
     cfg = configs.TrainConfig()
     # experiments.eval's gate reads the same cue: the member's pose within tau of straight.
     got = evaluate.trailer_vo_beta(root, index.scene_names, index.scene_index[order], index.frame_index[order])
@@ -714,3 +717,51 @@ def test_trailer_yaw_cue_streams_the_batch_articulation(export_root, tmp_path, m
         cue.step([None, None], 5.0, 0.0)
     with pytest.raises(ValueError, match="finite"):
         cue.step([None] * 3, float("nan"), 0.0)
+
+
+def test_lead_in_row_reads_the_can_bus_before_the_clip(export_root, tmp_path):
+    """Without a CAN bus the lead-in row is absent and asking for it names the missing file; with
+    one, the clip starts where the hitch model over the lead-in's odometry puts it (the records
+    inside the clip are not read for the start), and dCAP's prior takes the same articulation."""
+    import types as pytypes
+
+    from dcap_jax import truck_inputs
+
+    root, _ = export_root
+    sp = runner.load_split(root, "val")
+    assert not any(runner.has_lead_in(s) for s in sp.scenes)
+    with pytest.raises(ValueError, match="no CAN bus lead-in.*vehicle_monitor.json"):
+        runner.lead_in_kinematics(sp.scenes[0], 0.0)
+
+    lead_root = str(tmp_path / "lead")
+    shutil.copytree(root, lead_root)
+    L = 30
+    fi = reader.load_frame_index(lead_root)
+    for i, name in enumerate(fi.scene_names):
+        odo = runner.load_split(lead_root, "all").scenes[i]
+        w = np.where(np.arange(L) < 15, 0.1, 0.0)
+        can = {"time": np.concatenate([(np.arange(L) - L) / 10.0, np.arange(NUM_FRAMES) / 10.0]),
+               "wheel_speed": np.concatenate([np.full(L, 5.0), odo.speed]),
+               "gyro": np.concatenate([np.stack([0 * w, 0 * w, w], -1), np.stack([0 * odo.yaw_rate, 0 * odo.yaw_rate,
+                                                                                   odo.yaw_rate], -1)]),
+               "accel": np.zeros((L + NUM_FRAMES, 3))}
+        export.write_can_bus(lead_root, pytypes.SimpleNamespace(name=name, index=i, can_bus=can))
+    train, val = runner.load_split(lead_root, "train"), runner.load_split(lead_root, "val")
+    pred = runner.run_baselines(val, runner.static_per_trailer_type(train), runner.fit_start_shrink(train))
+    assert set(pred) == set(runner.TABLE_ROWS) | {runner.KINEMATICS_LEAD_IN}
+    s = val.scenes[0]
+    assert s.lead_speed.shape == (L,) and s.lead_yaw_rate[0] == pytest.approx(0.1)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    start = hitch.lead_in_start(f32(np.r_[s.lead_speed, s.speed[0]]), f32(np.r_[s.lead_yaw_rate, s.yaw_rate[0]]),
+                                s.geometry, runner.fit_start_shrink(train), dt=s.dt)
+    beta = runner.lead_in_kinematics(s, runner.fit_start_shrink(train))
+    assert beta[0] == pytest.approx(float(start), abs=1e-6) and abs(beta[0]) > 0.01
+    np.testing.assert_allclose(pred[runner.KINEMATICS_LEAD_IN][: len(s.rows)],
+                               np.asarray(hitch.front_rear_from_articulation(f32(beta), s.geometry)), atol=1e-5)
+    kin = truck_inputs.truck_inputs(lead_root, fi, kinematic_start="lead_in")["kin"]
+    np.testing.assert_allclose(kin[s.rows, 0], beta, atol=1e-6)
+    # The streaming cue, fed the lead-in and then the clip, gives the same articulation.
+    cue = runner.lead_in_cue(lead_root, s.trailer_type)
+    for v, w in zip(s.lead_speed, s.lead_yaw_rate):
+        cue.feed(v, w)
+    np.testing.assert_allclose([cue.step(None, v, w) for v, w in zip(s.speed, s.yaw_rate)], beta, atol=1e-5)

@@ -632,3 +632,23 @@ def test_dcap_frame_scale_fits_the_clip_start_shape_on_training_predictions():
     np.testing.assert_allclose(np.diagonal(out[0]), np.diagonal(cov[0]) * f[0])
     np.testing.assert_allclose(out[1, 0, 1], cov[1, 0, 1] * np.sqrt(f[2, 0] * f[2, 1]))
     np.testing.assert_allclose(out[2], cov[2])
+
+
+def test_lead_in_start_recovers_a_start_the_steady_state_misses():
+    """A clip that begins 0.6 s into a turn, the trailer still swinging in: the steady state of its
+    first odometry sample is far off; the hitch model over the 4.6 s of biased, scaled, noisy
+    odometry before it (straight, then the turn) finds the start within 0.01 rad. No lead-in:
+    the steady-state start."""
+    geom = _geometry()
+    T, k = 80, 46  # frames of lead-in + clip; the clip starts at frame k
+    v = np.full(T, 6.0)
+    w = np.where(np.arange(T) >= 40, 0.25, 0.0)
+    beta = np.asarray(hitch.hitch_kinematics(jnp.asarray(v, jnp.float32), jnp.asarray(w, jnp.float32), geom, dt=DT))
+    rng = np.random.default_rng(0)
+    v_meas = jnp.asarray(1.01 * v + 0.05 * rng.standard_normal(T), jnp.float32)
+    w_meas = jnp.asarray(w + 0.002 + 0.005 * rng.standard_normal(T), jnp.float32)
+    start = float(hitch.lead_in_start(v_meas[: k + 1], w_meas[: k + 1], geom, 1.0, dt=DT))
+    ss = float(hitch.steady_state_start(v_meas[k], w_meas[k], geom, 1.0))
+    assert abs(ss - beta[k]) > 0.1
+    assert start == pytest.approx(beta[k], abs=0.01)
+    assert float(hitch.lead_in_start(v_meas[k : k + 1], w_meas[k : k + 1], geom, 1.0, dt=DT)) == pytest.approx(ss)

@@ -196,6 +196,8 @@ def test_calibrator_carries_the_prior_like_the_batch(hitch_model):
     # With the trailer cameras' cue the network sees the cue's articulation and the sensitivity of
     # the prior from zero, as the loader gives a data.kinematic_start="trailer_vo" run.
     class Cue:  # stands in for trailer_vo.TrailerYawCue: the calibrator's side of its contract
+        needs_images = True
+
         def __init__(self):
             self.seen, self.resets = [], 0
 
@@ -224,6 +226,27 @@ def test_calibrator_carries_the_prior_like_the_batch(hitch_model):
     no_prior = dataclasses.replace(cfg, kinematic_prior=False)
     with pytest.raises(ValueError, match="kinematic_prior=False"):
         DynamicCalibrator(no_prior, params, geom, trailer_cue=cue)
+
+    # The odometry's own cue (a data.kinematic_start="lead_in" run): no trailer images, the
+    # articulation of the hitch model over the lead-in fed before the first frame and each frame's.
+    odo = hitch.OdometryCue(geom, shrink=0.5)
+    calib = DynamicCalibrator(cfg, params, geom, trailer_cue=odo)
+    lead_v, lead_w = np.full(20, 5.0), np.where(np.arange(20) < 10, 0.2, 0.0)
+    for v, w in zip(lead_v, lead_w):
+        odo.feed(v, w)
+    speeds, rates = np.full(6, 5.0), 0.1 * np.arange(6)
+    beta = np.asarray(hitch.hitch_kinematics(jnp.asarray(np.r_[lead_v, speeds], jnp.float32),
+                                             jnp.asarray(np.r_[lead_w, rates], jnp.float32), geom, dt=0.1,
+                                             beta0=hitch.steady_state_start(jnp.float32(5.0), jnp.float32(0.2), geom,
+                                                                            0.5)))[20:]
+    batched_odo = apply(params, seq_images[idx], ego_win, valid, arms=arms, kin=kin_seq.at[:, 0].set(beta))["pose_enc"]
+    for t in range(6):
+        calib.step(np.asarray(seq_images[t]), np.asarray(ego_seq[t]), odometry_t=(speeds[t], rates[t]))
+        np.testing.assert_allclose(calib.last_pose_enc, batched_odo[t], atol=5e-5)
+    with pytest.raises(ValueError, match="odometry_t"):
+        calib.step(np.asarray(seq_images[0]), np.asarray(ego_seq[0]))
+    with pytest.raises(ValueError, match="finite"):
+        odo.feed(float("nan"), 0.0)
 
     # The inference rule straight_prior: the first two frames (cue 0.05 and 0.10 rad) are within
     # 0.12 rad of straight and get the prior's own pose; the later ones stay the network's.
