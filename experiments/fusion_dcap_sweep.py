@@ -7,7 +7,8 @@ Per configuration (dCAP's error model white or a Gauss-Markov state, ``--dcap-er
 covariance grown by the frame's place in the clip or not, ``--dcap-frame-fit``; ``--dcap-skip``;
 ``--dcap-inflation``; ``--vo-dcap-scale``; the increments' robust update ``--huber-trailer-yaw``; dCAP's
 ``--huber-dcap``),
-the rows of :func:`fusion_table.run_rows` on the clean split, with the inputs and the
+with ``--lead-in`` every filter started where the CAN bus lead-in puts the trailer, the rows of
+:func:`fusion_table.run_rows` on the clean split, with the inputs and the
 training-split fits of ``fusion_table`` (both fits from ``--train-dcap``, the training split's dCAP
 predictions). The test split is refused: this is the choice; test is scored once with
 ``fusion_table`` and the chosen flags. Writes ``sweep.json`` (every configuration's rows) and
@@ -52,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="FusionNoise.huber_trailer_yaw values (the increments' robust update, sigma)")
     p.add_argument("--huber-dcap", default="inf",
                    help="FusionNoise.huber_dcap values (dCAP's robust update, sigma)")
+    p.add_argument("--lead-in", action="store_true", help="fusion_table's --lead-in: every filter starts where the "
+                                                          "CAN bus lead-in puts the trailer")
     p.add_argument("--out", default="runs/fusion_v2/sweep")
     args = p.parse_args(argv)
     if args.split == "test":
@@ -59,7 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     train = runner.load_split(args.data, "train")
     sp = fusion_table.load_faulted(args.data, args.split, train)
-    noise0 = fusion.tune_from_split(train)
+    shrink = runner.fit_start_shrink(train) if args.lead_in else None
+    noise0 = fusion.tune_from_split(train, lead_in_starts=fusion_table.lead_in_starts(train, shrink)
+                                    if args.lead_in else None)
     T_tr, cov_tr = fusion_table.load_dcap(args.train_dcap, train)
     frame_scale = fusion.fit_dcap_frame_scale(train, T_tr, cov_tr)
     noise = {(False, False): noise0, (False, True): noise0,
@@ -81,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                  huber_trailer_yaw=c["huber"],
                                                                  huber_dcap=c["huber_dcap"])
         pred, valid, diag = fusion_table.run_rows(sp, T_static, nz, dcap, cam_ok, c["inflation"], vo, c["skip"],
-                                                  frame_scale if c["frame_fit"] else None, c["vo_scale"])
+                                                  frame_scale if c["frame_fit"] else None, c["vo_scale"], shrink)
         summ = fusion_table.score(pred, valid, gt)
         rows = {k: {m: float(v[m]) for m in ("dT", "dx", "dy", "dz", "rra_rad")} for k, v in summ.items() if v["n"]}
         total = sum(rows[k]["dT"] for k in GOAL_ROWS)

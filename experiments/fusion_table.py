@@ -16,6 +16,9 @@ correlated error as a Gauss-Markov state of the filter (:func:`fusion.tune_dcap_
 ``--dcap-skip N`` keeps dCAP's first N frames of each clip out of the filter (:func:`skip_clip_start`);
 ``--dcap-frame-fit`` (dCAP's predictions on the training split) grows dCAP's covariance by the
 frame's place in the clip (:func:`fusion.fit_dcap_frame_scale`, :func:`fusion.inflate_dcap_by_frame`).
+``--lead-in`` starts every filter where the CAN bus lead-in (the tractor's odometry before the
+clip) puts the trailer, its spread the training clips' (:func:`lead_in_starts`), and adds the row
+``runner.KINEMATICS_LEAD_IN``.
 
 With ``--trailer-vo`` (the increments' cache folder, :func:`runner.measure_trailer_vo`) the trailer
 cameras' yaw increments (:mod:`dcap_jax.baselines.trailer_vo`) are fused as a measurement
@@ -60,7 +63,7 @@ import numpy as np
 
 from articulated_sim import faults
 from dcap_jax import metrics
-from dcap_jax.baselines import fusion, runner
+from dcap_jax.baselines import fusion, hitch, runner
 from dcap_jax.stt4at import reader, rig
 from experiments.pose_table import save_predictions
 
@@ -76,7 +79,7 @@ VO_ROWS = (runner.KINEMATICS_VO, VO_OUT, FUSED_VO)
 DCAP_VO_OUT = "GNSS out: odometry + dCAP + trailer cameras"
 FUSED_ALL_VO = "Fused (odometry + GNSS + dCAP + trailer cameras)"
 DCAP_VO_ROWS = (DCAP_VO_OUT, FUSED_ALL_VO)
-ALL_ROWS = ROWS + DCAP_ROWS + VO_ROWS + DCAP_VO_ROWS
+ALL_ROWS = (runner.KINEMATICS_LEAD_IN,) + ROWS + DCAP_ROWS + VO_ROWS + DCAP_VO_ROWS
 log = logging.getLogger(__name__)
 
 
@@ -235,10 +238,16 @@ def dcap_error_noise(train: runner.Split, T_dcap: np.ndarray, cov_dcap: np.ndarr
     return fusion.tune_dcap_error(train, T_dcap, cov_dcap, noise)
 
 
+def lead_in_starts(train: runner.Split, shrink: float) -> dict[str, float]:
+    """``{scene: rad}``: each training clip's articulation at frame 0 from its CAN bus lead-in
+    (:func:`runner.lead_in_kinematics`), what :func:`fusion.tune_from_split` fits ``beta_std`` on."""
+    return {s.name: float(runner.lead_in_kinematics(s, shrink)[0]) for s in train.scenes}
+
+
 def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: tuple | None = None,
              cam_ok: np.ndarray | None = None, dcap_inflation: float = 1.0,
              vo: tuple | None = None, dcap_skip: int = 0, dcap_frame_scale: np.ndarray | None = None,
-             vo_dcap_scale: float = 1.0) -> tuple[dict, dict, dict]:
+             vo_dcap_scale: float = 1.0, lead_in_shrink: float | None = None) -> tuple[dict, dict, dict]:
     """``({row: (N, 4, 4)}, {row: (N,) valid}, fused diagnostics)`` over the split's scenes.
 
     ``dcap``: ``(T (N, 4, 4), cov (N, 6, 6))`` from :func:`load_dcap` adds the dCAP rows; its
@@ -251,9 +260,14 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
     ``vo``: ``(increments {scene: (3, T - 1)}, runner.TrailerVOFit)`` of
     :func:`runner.measure_trailer_vo` adds the trailer-camera rows (``noise.trailer_yaw`` is the
     std the filter gives each increment); in the rows with dCAP too, their std is scaled by
-    ``vo_dcap_scale`` (:func:`vo_with_dcap`).
+    ``vo_dcap_scale`` (:func:`vo_with_dcap`). ``lead_in_shrink`` (the training split's
+    :func:`runner.fit_start_shrink`): every filter starts where the CAN bus lead-in puts the trailer
+    (``fuse(beta_start=...)``, ``noise`` tuned with :func:`lead_in_starts`), and the row
+    ``runner.KINEMATICS_LEAD_IN`` joins.
     """
     rows = ROWS + (DCAP_ROWS if dcap is not None else ())
+    if lead_in_shrink is not None:
+        rows = (runner.KINEMATICS_LEAD_IN,) + rows
     if vo is not None:
         rows += VO_ROWS + (DCAP_VO_ROWS if dcap is not None else ())
     pred = {k: [] for k in rows if k != runner.KINEMATICS_VO}
@@ -264,7 +278,13 @@ def run_rows(sp: runner.Split, T_static: dict, noise: fusion.FusionNoise, dcap: 
         base = runner.scene_baselines(s, T_static[s.trailer_type])
         for k in ROWS[:-1]:
             pred[k].append(base[k])
-        inputs = fusion.scene_inputs(s)
+        beta_start = None
+        if lead_in_shrink is not None:
+            beta_lead = runner.lead_in_kinematics(s, lead_in_shrink)
+            beta_start = runner.lead_in_before(s, lead_in_shrink)
+            pred[runner.KINEMATICS_LEAD_IN].append(np.asarray(hitch.front_rear_from_articulation(
+                jnp.asarray(beta_lead, jnp.float32), s.geometry), np.float64))
+        inputs = fusion.scene_inputs(s, beta_start)
         out = fusion.fuse_jit(**inputs, noise=noise, dt=s.dt)
         pred[FUSED].append(np.asarray(out.T_front_rear, np.float64))
         if dcap is not None:
@@ -443,6 +463,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trailer-vo", nargs="?", const=runner.TRAILER_VO_CACHE, default=None,
                    help="fuse the trailer cameras' yaw increments (cache folder of runner.measure_trailer_vo, "
                         f"default {runner.TRAILER_VO_CACHE}); adds the trailer-camera rows")
+    p.add_argument("--lead-in", action="store_true",
+                   help="start every filter where the CAN bus lead-in (the odometry before each clip) puts the "
+                        "trailer, its spread fitted on the training split; adds the lead-in kinematics row")
     p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
     p.add_argument("--table-id", default="fusion_dcap_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -450,8 +473,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     t0 = time.time()
     train = runner.load_split(args.data, "train")
-    noise = fusion.tune_from_split(train).replace(huber_trailer_yaw=args.huber_trailer_yaw,
-                                                  huber_dcap=args.huber_dcap)
+    shrink = runner.fit_start_shrink(train) if args.lead_in else None
+    starts = lead_in_starts(train, shrink) if args.lead_in else None
+    noise = fusion.tune_from_split(train, lead_in_starts=starts).replace(huber_trailer_yaw=args.huber_trailer_yaw,
+                                                                         huber_dcap=args.huber_dcap)
     frame_scale = None
     if args.dcap_frame_fit:
         T_tr, cov_tr = load_dcap(args.dcap_frame_fit, train)
@@ -494,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             noise_run = noise
         pred, valid, diag = run_rows(sp, T_static, noise_run, dcap, cam_ok, args.dcap_inflation, vo,
-                                     args.dcap_skip, frame_scale, args.vo_dcap_scale)
+                                     args.dcap_skip, frame_scale, args.vo_dcap_scale, shrink)
         gt = sp.T_front_rear
         summ = score(pred, valid, gt)
         entry = {"rows": {k: {m: v[m] for m in ("dT", "dx", "dy", "dz", "rra_rad", "n") if m in v}

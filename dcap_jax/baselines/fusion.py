@@ -38,7 +38,10 @@ state of the first odometry sample's curvature (:func:`dcap_jax.baselines.hitch.
 steady state is at most ``beta_ss_max`` (a gentle curve: a clip that starts in a sharp turn has
 caught the trailer swinging into it, :func:`steady_state_bound`). Each is weighed by how well it
 explains the reports so far (the bounded likelihood of :func:`gated_update`); the output is the
-moment-matched mixture.
+moment-matched mixture. Given the articulation the odometry before the clip implies
+(``fuse(beta_start=...)``: :func:`dcap_jax.baselines.runner.lead_in_kinematics` over the CAN bus
+lead-in), the start is that one hypothesis instead, spread ``beta_std``
+(:func:`tune_from_split` ``lead_in_starts``: the RMS of the training clips' lead-in starts).
 A clip's first frame otherwise knows the tractor's yaw, and so the articulation, only from one
 GNSS heading. With no report at all the weights stay at the prior shares.
 
@@ -461,7 +464,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
          tractor: GnssImu | None = None, trailer: GnssImu | None = None,
          dcap_pose: jax.Array | None = None, dcap_cov: jax.Array | None = None,
          dcap_weight: jax.Array | None = None, trailer_yaw: jax.Array | None = None,
-         trailer_yaw_std: jax.Array | None = None, dt: float = 0.1) -> FusionOutput:
+         trailer_yaw_std: jax.Array | None = None, beta_start: jax.Array | None = None,
+         dt: float = 0.1) -> FusionOutput:
     """Fuse every available source over one scene of T frames. ``-> FusionOutput``.
 
     ``speed (T,)``: wheel odometry (m/s); ``yaw_rate (T,)``: tractor gyro z (rad/s); NaN =
@@ -475,7 +479,11 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     :func:`dcap_jax.baselines.trailer_vo.trailer_yaw_increments` shifted by one frame, element 0
     and missing ones NaN), std ``noise.trailer_yaw`` or, per frame, ``trailer_yaw_std (T,)`` (e.g.
     :func:`dcap_jax.baselines.runner.increment_std` shifted alike), or None; used only where the
-    interval's odometry is valid (the model needs it). Pure: jit with ``dt`` static.
+    interval's odometry is valid (the model needs it). ``beta_start ()``: the articulation the
+    odometry before the clip gives the frame before frame 0 (its lead-in's last record,
+    :func:`dcap_jax.baselines.runner.lead_in_before`; frame 0 is predicted from the prior over one
+    interval, as from the training prior), or None: the start is then that one hypothesis, spread
+    ``noise.beta_std`` (module docstring). Pure: jit with ``dt`` static.
     """
     speed = jnp.asarray(speed)
     dtype = speed.dtype
@@ -546,6 +554,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     ok_ss = odo_ok[0] & (jnp.abs(beta_ss) <= noise.beta_ss_max) & (noise.beta_ss_share > 0)
     has_ss = odo_ok[0] & jnp.isfinite(beta_ss)
     x0_prior = x0.at[BETA].add(jnp.where(has_ss, noise.beta_ss_gain * beta_ss, 0.0))
+    if beta_start is not None:
+        x0_prior, ok_ss = x0.at[BETA].set(jnp.asarray(beta_start, dtype)), jnp.asarray(False)
     x0s = jnp.stack([x0_prior, x0.at[BETA].set(jnp.where(ok_ss, beta_ss, x0[BETA]))])
     P0s = jnp.stack([P0, P0.at[BETA, BETA].set(jnp.asarray(noise.beta_ss_std, dtype) ** 2)])
     share = jnp.where(ok_ss, jnp.clip(noise.beta_ss_share, 0.0, 1.0 - 1e-6), 0.0)
@@ -653,7 +663,8 @@ def dcap_covariance_weight(ok: jax.Array, config: CameraHealthConfig = CameraHea
 # Tuning on training scenes, and running on an exported scene
 
 
-def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: bool = True) -> FusionNoise:
+def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: bool = True,
+                    lead_in_starts: dict[str, float] | None = None) -> FusionNoise:
     """:class:`FusionNoise` measured on a split's scenes (pass the TRAINING split only).
 
     ``train``: :class:`dcap_jax.baselines.runner.Split`. Per quantity, against the ground truth
@@ -669,7 +680,9 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
     share over all clips and no shift of the prior) and the pitch/roll step. Gates stay the
     chi-square quantiles. Each std is floored at ``floor``'s value / 4 (default
     :class:`FusionNoise`) so a noise-free export does not make a filter that trusts a source
-    absolutely.
+    absolutely. ``lead_in_starts`` (``{scene: rad}``, every training scene's articulation at frame 0
+    from its lead-in, what ``fuse(beta_start=...)`` takes): ``beta_std`` is then their RMS error
+    and the steady-state hypothesis is off.
     """
     floor = floor or FusionNoise()
     idx = train.index
@@ -744,6 +757,13 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
     at_ss = near & within
     gain = (hitch.fit_start_shrink(cat["ss_at"][~at_ss], cat["ss_at"][~at_ss] + ss[~at_ss] - beta_mean)
             if start_by_curve else 0.0)
+    beta_std = at_least(float(np.std(cat["art"])), "beta_std")
+    if lead_in_starts is not None:
+        missing = sorted({sc.name for sc in train.scenes} - set(lead_in_starts))
+        if missing:
+            raise ValueError(f"tune_from_split: lead_in_starts lacks the training scenes {missing[:5]}")
+        beta_std = at_least(rms([lead_in_starts[sc.name] - sc.articulation[0] for sc in train.scenes]), "beta_std")
+        at_ss = np.zeros_like(at_ss)
     return floor.replace(
         beta_ss_max=ss_max, beta_ss_share=float(np.sum(at_ss) / max(np.sum(within), 1)), beta_ss_gain=gain,
         beta_ss_std=at_least(rms(ss[near]) if near.any() else floor.beta_ss_std, "beta_ss_std"),
@@ -755,7 +775,7 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
         scale_std=at_least(rms(cat["scale"]), "scale_std"),
         beta_process=at_least(rms(cat["beta"]), "beta_process"),
         pos_process=at_least(rms(cat["xy"]), "pos_process"),
-        beta_mean=beta_mean, beta_std=at_least(float(np.std(cat["art"])), "beta_std"),
+        beta_mean=beta_mean, beta_std=beta_std,
         # Medians: GNSS cannot see pitch/roll, so without dCAP the estimate is this prior; most scenes
         # are flat (hitch pitch 0) and a few sloped ones drag the mean off all of them.
         pitch_mean=float(np.median(pr[:, 1])), roll_mean=float(np.median(pr[:, 0])),
@@ -890,8 +910,9 @@ def inflate_dcap_by_frame(cov: np.ndarray, frame_index: np.ndarray, factors: np.
     return np.asarray(cov, np.float64) * r[:, :, None] * r[:, None, :]
 
 
-def scene_inputs(scene) -> dict:
-    """:func:`fuse` keyword inputs of a :class:`~dcap_jax.baselines.runner.SceneData` (float32).
+def scene_inputs(scene, beta_start: float | None = None) -> dict:
+    """:func:`fuse` keyword inputs of a :class:`~dcap_jax.baselines.runner.SceneData` (float32),
+    with ``beta_start`` (rad, the articulation the lead-in gives the first frame) where given.
 
     GNSS positions are shifted to the scene's first finite antenna fix (float32 keeps millimetres
     near the origin only); a unit that never reports stays all-NaN.
@@ -907,5 +928,8 @@ def scene_inputs(scene) -> dict:
         return GnssImu(position=jnp.asarray(np.asarray(u.position) - origin, jnp.float32),
                        heading=jnp.asarray(u.heading, jnp.float32), gyro=jnp.asarray(u.gyro, jnp.float32))
 
-    return {"speed": jnp.asarray(scene.speed, jnp.float32), "yaw_rate": jnp.asarray(scene.yaw_rate, jnp.float32),
-            "geom": scene.geometry, "tractor": cast(scene.tractor), "trailer": cast(scene.trailer)}
+    out = {"speed": jnp.asarray(scene.speed, jnp.float32), "yaw_rate": jnp.asarray(scene.yaw_rate, jnp.float32),
+           "geom": scene.geometry, "tractor": cast(scene.tractor), "trailer": cast(scene.trailer)}
+    if beta_start is not None:
+        out["beta_start"] = jnp.float32(beta_start)
+    return out

@@ -837,6 +837,18 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: st
 _ARTICULATIONS: dict[tuple[str, str, str], tuple[tuple, dict[str, np.ndarray]]] = {}
 
 
+def lead_in_before(s: SceneData, start_shrink: float) -> float:
+    """rad: the articulation at the lead-in's last record, one frame before the clip's first (the
+    prior :func:`dcap_jax.baselines.fusion.fuse` steps frame 0 from, its ``beta_start``); for a clip
+    without a lead-in, the steady-state start of its first sample, as the filter's cold prior."""
+    if not has_lead_in(s):
+        lead_in_kinematics(s, start_shrink)  # raises, naming the file
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    if len(s.lead_speed) == 0:
+        return float(hitch.steady_state_start(f32(s.speed[0]), f32(s.yaw_rate[0]), s.geometry, f32(start_shrink)))
+    return float(_lead_in_start_jit(f32(s.lead_speed), f32(s.lead_yaw_rate), s.geometry, f32(start_shrink), dt=s.dt))
+
+
 def lead_in_articulation(root: str) -> dict[str, np.ndarray]:
     """``{scene: (T,)}``: :func:`lead_in_kinematics` of every scene of the export at ``root`` (train,
     val and test), its lead-in's start at the training split's :func:`fit_start_shrink`. Raises

@@ -760,6 +760,15 @@ def test_lead_in_row_reads_the_can_bus_before_the_clip(export_root, tmp_path):
                                np.asarray(hitch.front_rear_from_articulation(f32(beta), s.geometry)), atol=1e-5)
     kin = truck_inputs.truck_inputs(lead_root, fi, kinematic_start="lead_in")["kin"]
     np.testing.assert_allclose(kin[s.rows, 0], beta, atol=1e-6)
+    # The fused filter's start spread is the training clips' lead-in error; a scene without a start is named.
+    from dcap_jax.baselines import fusion
+
+    starts = {sc.name: float(runner.lead_in_kinematics(sc, 0.0)[0]) for sc in train.scenes}
+    nz = fusion.tune_from_split(train, lead_in_starts=starts)
+    rms = np.sqrt(np.mean([(starts[sc.name] - sc.articulation[0]) ** 2 for sc in train.scenes]))
+    assert nz.beta_std == pytest.approx(max(rms, fusion.FusionNoise().beta_std / 4)) and nz.beta_ss_share == 0.0
+    with pytest.raises(ValueError, match="lacks the training scenes"):
+        fusion.tune_from_split(train, lead_in_starts={})
     # The streaming cue, fed the lead-in and then the clip, gives the same articulation.
     cue = runner.lead_in_cue(lead_root, s.trailer_type)
     for v, w in zip(s.lead_speed, s.lead_yaw_rate):

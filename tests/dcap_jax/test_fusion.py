@@ -652,3 +652,20 @@ def test_lead_in_start_recovers_a_start_the_steady_state_misses():
     assert abs(ss - beta[k]) > 0.1
     assert start == pytest.approx(beta[k], abs=0.01)
     assert float(hitch.lead_in_start(v_meas[k : k + 1], w_meas[k : k + 1], geom, 1.0, dt=DT)) == pytest.approx(ss)
+
+
+def test_the_filter_starts_where_the_lead_in_puts_the_trailer():
+    """Odometry alone from a clip that starts swinging out of a turn (0.3 rad): started at the
+    articulation the lead-in gives the frame before (``beta_start``, spread 5 mrad) the filter
+    follows the truth from frame 0; from the training prior (zero, 0.4 rad) it is off by the
+    unforgotten start."""
+    geom, speed, yaw_rate, beta, _ = _steady_turn(6.0, 0.0, 0.3, T=61)
+    speed, yaw_rate = speed[1:], yaw_rate[1:]  # the clip is frames 1-60, frame 0 the lead-in
+    noise = fusion.FusionNoise(beta_std=0.005)
+    src = _sources(speed.shape[0], noise)
+    lead = fusion.fuse_jit(speed, yaw_rate, geom, **src, beta_start=jnp.float32(beta[0]), dt=DT)
+    beta = beta[1:]
+    cold = fusion.fuse_jit(speed, yaw_rate, geom, **src, dt=DT)
+    err_lead = np.abs(np.asarray(lead.x[:, fusion.BETA]) - beta)
+    err_cold = np.abs(np.asarray(cold.x[:, fusion.BETA]) - beta)
+    assert err_lead.max() < 0.01 and err_cold[:10].min() > 0.1, (err_lead.max(), err_cold[:10].min())
