@@ -13,9 +13,9 @@ With ``pose_head="hitch"`` or ``kinematic_prior`` the calibrator needs the truck
 ``dcap_jax.baselines.runner.workshop_geometry``); with ``kinematic_prior`` it also carries the
 off-axle-hitch articulation integrated from every ego motion since the stream started, the state
 that the training data precomputes with :func:`dcap_jax.baselines.hitch.kinematic_prior` (same step,
-same result). A run trained with ``data.kinematic_start="trailer_vo"`` (``make train``'s default)
-starts its prior where the trailer's own cameras put it: the calibrator then takes a
-:class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` and, each frame, the trailer cameras'
+same result). A run trained with ``data.kinematic_start="trailer_vo"`` (``make train``'s default of
+sessions 10-13) starts its prior where the trailer's own cameras put it: the calibrator then takes
+a :class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` and, each frame, the trailer cameras'
 grayscale images at the export's resolution and the tractor's wheel odometry and gyro::
 
     cue = runner.trailer_yaw_cue("data/default", trailer_type)   # fitted on the training split
@@ -24,8 +24,9 @@ grayscale images at the export's resolution and the tractor's wheel odometry and
 
 The prior's articulation is then the cue's, its sensitivity still the ego motion's, as in the
 training data (:func:`dcap_jax.truck_inputs.truck_inputs`). A run trained with
-``data.kinematic_start="lead_in"`` takes an :class:`~dcap_jax.baselines.hitch.OdometryCue` instead,
-fed the odometry since the truck set off (the CAN bus before the first frame), then each frame's::
+``data.kinematic_start="lead_in"`` (``make train``'s default since session 14) takes an
+:class:`~dcap_jax.baselines.hitch.OdometryCue` instead, fed the odometry since the truck set off
+(the CAN bus before the first frame), then each frame's::
 
     cue = runner.lead_in_cue("data/default_colours", trailer_type)
     calib = load_calibrator("runs/default", geometry=geom, trailer_cue=cue)

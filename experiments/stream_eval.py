@@ -6,10 +6,10 @@ against the batch evaluation of the same checkpoint.
 Every clip of the split goes through :class:`dcap_jax.calibrator.DynamicCalibrator` (reset at each
 clip's first frame, the truck's geometry measured on the training split) one frame at a time: the
 six images as the loader decodes them, the ego motion, and, for a run trained with
-``data.kinematic_start="trailer_vo"`` (``make train``'s default), the trailer cameras' grayscale
+``data.kinematic_start="trailer_vo"``, the trailer cameras' grayscale
 frames at the export's resolution and the wheel odometry and gyro for its
 :class:`~dcap_jax.baselines.trailer_vo.TrailerYawCue` (fitted on the training split); for one
-trained with ``data.kinematic_start="lead_in"``, the odometry for its
+trained with ``data.kinematic_start="lead_in"`` (``make train``'s default), the odometry for its
 :class:`~dcap_jax.baselines.hitch.OdometryCue`, fed the clip's CAN bus lead-in first. Prints ΔT and
 RRA of the streamed poses, the largest difference from the batched model's poses on the same
 frames (what ``experiments.eval`` scores), and the time per frame of the cue and of the whole step;

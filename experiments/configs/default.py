@@ -1,23 +1,28 @@
-"""Default run of `make train`: tiny dCAP with the hitch head and the kinematic prior started where
-the trailer's own cameras put it, augmented, on the `default` benchmark (84 scenes, 2,016 frames,
-held-out-town test split), and near straight road the prior's own pose.
+"""Default run of `make train`: tiny dCAP with the hitch head and the kinematic prior integrated over
+the odometry since the truck set off (the CAN bus lead-in), augmented, on the `default` benchmark
+(84 scenes, 2,016 frames, held-out-town test split), and near straight road the prior's own pose.
 
 Run:
     make train
     # or: python -m experiments.train --config default
 
 This is experiments/configs/zero_start.py (the default of the fifth to ninth sessions; its
-docstring says what each of its choices is and how it was chosen) with two changes:
+docstring says what each of its choices is and how it was chosen) with these changes:
 
-* ``data.kinematic_start="trailer_vo"`` (session 10): the kinematic prior's articulation is the
-  online estimate of the row "Hitch kinematics + trailer-camera yaw (vision, no GNSS)", the hitch
-  model integrated from the wheel odometry from the start that best explains the trailer cameras'
-  yaw increments so far (:class:`dcap_jax.baselines.trailer_vo.TrailerYawCue`; two-view geometry
-  under the trailer's wheel constraint, fitted on the training split only). Vision only: no GNSS
-  anywhere. The increments are measured once per export (OpenCV, about 3 minutes for data/default
-  on 2 cores) and kept in runs/trailer_vo; the streaming calibrator computes the same cue frame by
-  frame (``load_calibrator(run, geometry=..., trailer_cue=runner.trailer_yaw_cue(export,
-  trailer_type))``). Chosen on val (0.066 m against 0.237 m for the prior from zero, session 9).
+* ``data.kinematic_start="lead_in"`` (session 14): the kinematic prior's articulation is the row
+  "Hitch kinematics over the lead-in (odometry, no GNSS)": the hitch model integrated from the
+  tractor's wheel odometry and gyro since the rollout's first frame, through the CAN bus records
+  before the clip (generator v5 exports them, docs/dataset.md) into the clip
+  (:func:`dcap_jax.baselines.runner.lead_in_articulation`). A truck's calibrator has run since it
+  set off; a clip that starts inside a turn no longer starts cold. Vision only in the sense of the
+  issue: images and ego motion, no GNSS anywhere. The streaming calibrator takes the same state
+  (``load_calibrator(run, geometry=..., trailer_cue=runner.lead_in_cue(export, trailer_type))``,
+  fed the odometry before the first frame). Chosen on val by a rule written before the runs
+  (runs/leadin/RULE.md, docs/results.md ``pose_val_lead_in``): the three val splits' average
+  0.0975 -> 0.0554 m, RRA 0.0072 -> 0.0044 rad against the prior from the trailer cameras (session
+  10's ``"trailer_vo"``, 0.093 m alone on the default val), better on the default val and with
+  Town01 held out, worse with Town02 held out (0.190 -> 0.102 m, there above the lead-in
+  kinematics alone, 0.048).
 * ``data.root="data/default_colours"`` (session 12): the ``default`` preset generated with
   ``--randomize-appearance --keep-textures``: every training scene's ground, roads, sidewalks and
   facades get colours drawn from wide HSV ranges, their textures kept (towns.randomize_appearance);
@@ -30,33 +35,29 @@ docstring says what each of its choices is and how it was chosen) with two chang
   sees motion by.
 * ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
   calibrator; the training loss is unchanged, so the network trains exactly as before). Where the
-  cue puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
+  prior puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
   elsewhere. On unseen towns the image network's corrections on straight road cost more than they
-  give. The tau was chosen on three val splits (the default val, Town01 held out, Town02 held
-  out): 0.1023 m on average against 0.1091 without the rule, better on each
-  (docs/results.md, ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md).
+  give. The tau was chosen on three val splits with the trailer cameras' prior (docs/results.md,
+  ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md) and kept.
 
-Expected on the 2-core CPU (a fresh clone of 3d508b9, 2026-12-24, nothing else heavy running: 12
-min 4 s in all with the venv build; data/default_colours 4.7 min, the trailer cameras' increments and
-1,728 training steps 5.8 min, then the two evaluations; a clone of 3905eda, 2026-12-25, printed the
-same rows in 15 min 17 s, the machine slower that day), next to static calibration and the cue
-alone (the row the prior starts from, without the network):
+Expected on the 2-core CPU, next to static calibration and the lead-in kinematics alone (the row
+the prior is, without the network), as runs/leadin/default printed them (the same recipe on
+data/default_arc, make train's bytes; session 14, 2026-12-25):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
-    | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.093 | 0.076 | 0.022 | 0.032 | 0.008 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.055 | 0.051 | 0.008 | 0.011 | 0.005 |
+    | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.049 | 0.038 | 0.019 | 0.014 | 0.004 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.033 | 0.029 | 0.007 | 0.008 | 0.003 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
-    | Hitch kinematics + trailer-camera yaw (vision, no GNSS) | 0.150 | 0.134 | 0.021 | 0.035 | 0.011 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.166 | 0.150 | 0.022 | 0.042 | 0.013 |
+    | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.044 | 0.030 | 0.021 | 0.006 | 0.003 |
+    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.048 | 0.039 | 0.014 | 0.007 | 0.004 |
 
-On test dCAP is 8.9x better than static in ΔT and 8.4x in RRA (session 11's default on the towns
-as built: 0.161 m / 0.013 rad; the vision issue asks 10x), under the paper's 0.45 m / 0.04 rad,
-still behind the cue alone: in the test towns' turns the image network's corrections cost too,
-which no val split shows (docs/results.md, ``pose_default_test_vo_no_images_diagnostic``,
-``make_train_s12_test``). The prior from zero (zero_start) scores 0.550 m / 0.048 rad on test.
+On test dCAP is 31x better than static in ΔT and 27x in RRA (the vision issue asks 10x and the
+paper's 0.45 m / 0.04 rad), but no better than the lead-in kinematics alone: on the test towns the
+image network's corrections cost as much as they give (docs/results.md ``pose_lead_in_test``,
+per maneuver). With the trailer cameras' prior (session 13's default) test was 0.166 m / 0.013 rad.
 """
 
 import dataclasses
@@ -72,5 +73,5 @@ GENERATE_ARGS = ("--randomize-appearance", "--keep-textures")
 def get_config():
     cfg = zero_start.get_config()
     return dataclasses.replace(cfg, name="default", model={**cfg.model, "straight_prior": 0.05},
-                               data=dataclasses.replace(cfg.data, kinematic_start="trailer_vo", root=DATA_ROOT,
+                               data=dataclasses.replace(cfg.data, kinematic_start="lead_in", root=DATA_ROOT,
                                                         generate_args=GENERATE_ARGS))
