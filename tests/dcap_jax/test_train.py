@@ -278,9 +278,11 @@ def test_experiment_configs_load_and_describe_themselves(name):
         assert cfg.data.root == "data/default_colours"
     if name == "held_out_40ft":
         assert cfg.data.trailer_types == ("53ft", "48ft")
-    # make train's default integrates its prior over the CAN bus lead-in; the GPU row's config starts
-    # it from the trailer cameras; the configs whose rows were measured with the prior from zero keep it.
-    assert cfg.data.kinematic_start == {"default": "lead_in", "gpu_trailer_vo": "trailer_vo"}.get(name, "zero")
+    # make train's default and the GPU row's config integrate the prior over the CAN bus lead-in,
+    # gpu_trailer_vo starts it from the trailer cameras; the configs whose rows were measured with the
+    # prior from zero keep it.
+    assert cfg.data.kinematic_start == {"default": "lead_in", "gpu_lead_in": "lead_in",
+                                        "gpu_trailer_vo": "trailer_vo"}.get(name, "zero")
     # Only make train's default takes the prior's own pose near straight (an inference rule).
     assert model_cfg.straight_prior == (0.05 if name == "default" else 0.0)
 
