@@ -501,14 +501,18 @@ def has_lead_in(s: SceneData) -> bool:
     return s.lead_speed is not None and s.lead_yaw_rate is not None
 
 
+def _require_lead_in(s: SceneData) -> None:
+    if not has_lead_in(s):
+        raise ValueError(f"scene {s.name}: the export has no CAN bus lead-in (can_bus/{s.name}_vehicle_monitor.json); "
+                         "regenerate it with the current generator")
+
+
 def lead_in_kinematics(s: SceneData, start_shrink: float) -> np.ndarray:
     """``(T,)`` rad: the GNSS-free hitch kinematics over the clip from the start its CAN bus lead-in
     gives (:func:`hitch.lead_in_start`, the lead-in's own start at ``start_shrink`` times the steady
     state). Vision-free and GNSS-free: the odometry a truck's bus has held since it set off.
     Raises ValueError for a scene without a lead-in."""
-    if not has_lead_in(s):
-        raise ValueError(f"scene {s.name}: the export has no CAN bus lead-in (can_bus/{s.name}_vehicle_monitor.json); "
-                         "regenerate it with the current generator")
+    _require_lead_in(s)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     v = f32(np.concatenate([s.lead_speed, s.speed[:1]]))
     w = f32(np.concatenate([s.lead_yaw_rate, s.yaw_rate[:1]]))
@@ -841,8 +845,7 @@ def lead_in_before(s: SceneData, start_shrink: float) -> float:
     """rad: the articulation at the lead-in's last record, one frame before the clip's first (the
     prior :func:`dcap_jax.baselines.fusion.fuse` steps frame 0 from, its ``beta_start``); for a clip
     without a lead-in, the steady-state start of its first sample, as the filter's cold prior."""
-    if not has_lead_in(s):
-        lead_in_kinematics(s, start_shrink)  # raises, naming the file
+    _require_lead_in(s)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     if len(s.lead_speed) == 0:
         return float(hitch.steady_state_start(f32(s.speed[0]), f32(s.yaw_rate[0]), s.geometry, f32(start_shrink)))

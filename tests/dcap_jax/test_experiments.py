@@ -756,6 +756,10 @@ def test_lead_in_row_reads_the_can_bus_before_the_clip(export_root, tmp_path):
                                 s.geometry, runner.fit_start_shrink(train), dt=s.dt)
     beta = runner.lead_in_kinematics(s, runner.fit_start_shrink(train))
     assert beta[0] == pytest.approx(float(start), abs=1e-6) and abs(beta[0]) > 0.01
+    # The fused filter's prior sits one frame earlier, at the lead-in's last record.
+    before = hitch.lead_in_start(f32(s.lead_speed), f32(s.lead_yaw_rate), s.geometry, runner.fit_start_shrink(train),
+                                 dt=s.dt)
+    assert runner.lead_in_before(s, runner.fit_start_shrink(train)) == pytest.approx(float(before), abs=1e-6)
     np.testing.assert_allclose(pred[runner.KINEMATICS_LEAD_IN][: len(s.rows)],
                                np.asarray(hitch.front_rear_from_articulation(f32(beta), s.geometry)), atol=1e-5)
     kin = truck_inputs.truck_inputs(lead_root, fi, kinematic_start="lead_in")["kin"]
