@@ -40,9 +40,10 @@ docstring says what each of its choices is and how it was chosen) with these cha
   give. The tau was chosen on three val splits with the trailer cameras' prior (docs/results.md,
   ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md) and kept.
 
-Expected on the 2-core CPU, next to static calibration and the lead-in kinematics alone (the row
-the prior is, without the network), as runs/leadin/default printed them (the same recipe on
-data/default_arc, make train's bytes; session 14, 2026-12-25):
+Expected on the 2-core CPU (a fresh clone of d25ab67, 2026-12-25, nothing else heavy running: 14
+min 12 s in all with the venv build; data/default_colours 6.0 min, 1,728 training steps and the
+two evaluations 5.6 min), next to static calibration and the lead-in kinematics alone (the row
+the prior is, without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
