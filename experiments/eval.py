@@ -192,6 +192,12 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
                                   cfg.data.train_split, () if measured_geometry else known, beta)
         errors[runner.KINEMATICS_LEAD_IN] = metrics.pose_errors(T_lead, pred["T_gt"])
     errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
+    if model_cfg.straight_prior > 0 and not ensemble:
+        # What the network itself says, beside the rule that may replace it by the prior's pose.
+        raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0)
+        raw = tr.predict_source(params, raw_cfg, source, mesh, max_batches)
+        errors[f"{variant_name(raw_cfg)}, the network's pose everywhere"] = metrics.pose_errors(raw["T_pred"],
+                                                                                                raw["T_gt"])
     if ensemble:
         T_mean = np.asarray(geometry.mean_pose(np.stack(members)))
         errors[f"{variant_name(model_cfg)}, mean of {len(members)} runs"] = metrics.pose_errors(T_mean, pred["T_gt"])

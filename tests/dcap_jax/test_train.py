@@ -283,8 +283,8 @@ def test_experiment_configs_load_and_describe_themselves(name):
     # prior from zero keep it.
     assert cfg.data.kinematic_start == {"default": "lead_in", "gpu_lead_in": "lead_in",
                                         "gpu_trailer_vo": "trailer_vo"}.get(name, "zero")
-    # Only make train's default takes the prior's own pose near straight (an inference rule).
-    assert model_cfg.straight_prior == (0.05 if name == "default" else 0.0)
+    # Only make train's default takes the prior's own pose (an inference rule; since session 14 everywhere).
+    assert model_cfg.straight_prior == (1000.0 if name == "default" else 0.0)
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
