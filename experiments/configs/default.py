@@ -1,6 +1,7 @@
 """Default run of `make train`: tiny dCAP with the hitch head and the kinematic prior integrated over
 the odometry since the truck set off (the CAN bus lead-in), augmented, on the `default` benchmark
-(84 scenes, 2,016 frames, held-out-town test split), and near straight road the prior's own pose.
+(84 scenes, 2,016 frames, held-out-town test split); its output is the prior's own pose on every
+frame (the straight-road rule at tau 1000, chosen on val), the network's printed beside it.
 
 Run:
     make train
@@ -33,32 +34,41 @@ docstring says what each of its choices is and how it was chosen) with these cha
   gain is not established. Repainting the textures too
   (plain surfaces in training) lost, mostly in the U-turns: the textures carry what the network
   sees motion by.
-* ``model.straight_prior=0.05`` (session 11): an inference rule (prediction and the streaming
-  calibrator; the training loss is unchanged, so the network trains exactly as before). Where the
-  prior puts the trailer within 0.05 rad of straight, the pose is the prior's own, the network's
-  elsewhere. On unseen towns the image network's corrections on straight road cost more than they
-  give. The tau was chosen on three val splits with the trailer cameras' prior (docs/results.md,
-  ``pose_cuegate_val``; the rule was written before the runs, runs/cuegate/RULE.md) and kept.
+* ``model.straight_prior=1000`` (sessions 11 and 14): an inference rule (prediction and the
+  streaming calibrator; the training loss is unchanged, so the network trains exactly as before).
+  Where the prior puts the trailer within tau rad of straight, the pose is the prior's own, the
+  network's elsewhere. Session 11 chose tau 0.05 with the trailer cameras' prior
+  (``pose_cuegate_val``); for the lead-in prior session 14 chose again on the three val splits by
+  a rule written before the sweep (runs/leadin/RULE_tau.md, ``pose_val_lead_in_tau``): tau 0
+  0.0563 m on average, 0.05 0.0554, 0.1 0.0567, 0.2 0.0568, **1000 (the prior's pose everywhere)
+  0.0489**. So make train's pose is its prior's on every frame: on the three val splits together
+  the image network's corrections do not pay (they help on the default val and with Town01 held
+  out, 0.049 -> 0.033 / 0.031 m, and cost twice that with Town02 held out, 0.049 -> 0.102). The
+  network is still trained and evaluated: the row "..., the network's pose everywhere" is its
+  own pose (``experiments.eval`` prints it beside the rule's).
 
-Expected on the 2-core CPU (a fresh clone of d25ab67, 2026-12-25, nothing else heavy running: 14
-min 12 s in all with the venv build; data/default_colours 6.0 min, 1,728 training steps and the
-two evaluations 5.6 min), next to static calibration and the lead-in kinematics alone (the row
-the prior is, without the network):
+Expected on the 2-core CPU (a fresh clone of 2d25af8, 2026-12-25, nothing else heavy running: 12 min 52 s in
+all with the venv build; data/default_colours 5.2 min, 1,728 training steps and the two
+evaluations 4.9 min), next to static calibration and the lead-in kinematics
+alone (the row the prior is, without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
     | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.049 | 0.038 | 0.019 | 0.014 | 0.004 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.033 | 0.029 | 0.007 | 0.008 | 0.003 |
+    | dCAP (..., the prior's pose within 1000 rad of straight) | 0.049 | 0.038 | 0.019 | 0.014 | 0.004 |
+    | dCAP (...), the network's pose everywhere | 0.036 | 0.031 | 0.008 | 0.008 | 0.004 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
     | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.044 | 0.030 | 0.021 | 0.006 | 0.003 |
-    | dCAP (..., the prior's pose within 0.05 rad of straight) | 0.048 | 0.039 | 0.014 | 0.007 | 0.004 |
+    | dCAP (..., the prior's pose within 1000 rad of straight) | 0.044 | 0.030 | 0.021 | 0.006 | 0.003 |
+    | dCAP (...), the network's pose everywhere | 0.083 | 0.074 | 0.018 | 0.007 | 0.009 |
 
-On test dCAP is 31x better than static in ΔT and 27x in RRA (the vision issue asks 10x and the
-paper's 0.45 m / 0.04 rad), but no better than the lead-in kinematics alone: on the test towns the
-image network's corrections cost as much as they give (docs/results.md ``pose_lead_in_test``,
-per maneuver). With the trailer cameras' prior (session 13's default) test was 0.166 m / 0.013 rad.
+On test make train is 34x better than static in ΔT and RRA (the vision issue asks 10x and the
+paper's 0.45 m / 0.04 rad), through its prior: the network's own pose on the unseen towns is
+worse than the prior it corrects (docs/results.md ``make_train_s14_test``, per maneuver). With
+tau 0.05 (scored once before the re-choice) test was 0.048 m / 0.004 rad; with the trailer
+cameras' prior (session 13's default) 0.166 m / 0.013 rad.
 """
 
 import dataclasses
