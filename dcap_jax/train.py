@@ -397,7 +397,10 @@ def train(
 def _evaluate(state: TrainState, model_cfg, source: BatchSource | None, mesh: Mesh, cfg: TrainConfig) -> dict:
     if source is None:
         return {}
-    pred = predict_source(state.params, model_cfg, source, mesh, cfg.max_eval_batches)
+    # The network's own pose: the straight-road rule (an inference rule) may replace it by the prior's
+    # on every frame (make train's tau since session 14), and "best" must still choose between networks.
+    raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0)
+    pred = predict_source(state.params, raw_cfg, source, mesh, cfg.max_eval_batches)
     return {f"val_{k}": v for k, v in pose_summary(pred["T_pred"], pred["T_gt"]).items()}
 
 
