@@ -322,3 +322,24 @@ def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_p
     clip_time = report["by_clip_time"][own]  # the synthetic clips have 6 frames
     assert list(clip_time) == ["frame 0", "frames 1-2", "frames 3-5"]
     assert sum(g["n"] for g in clip_time.values()) == report["num_frames"]
+
+
+def test_per_epoch_validation_scores_the_network_not_the_rule(monkeypatch):
+    """The straight-road rule may replace every pose by the prior's (make train's tau since session
+    14); the per-epoch validation, which picks the "best" checkpoint, must score the network's own."""
+    import dataclasses
+    import types
+
+    from dcap_jax.models.dcap import DCAPConfig
+
+    seen = []
+
+    def predict(params, model_cfg, source, mesh, max_batches=0):
+        seen.append(model_cfg.straight_prior)
+        T = np.tile(np.eye(4), (3, 1, 1))
+        return {"T_pred": T, "T_gt": T}
+
+    monkeypatch.setattr(tr, "predict_source", predict)
+    model_cfg = dataclasses.replace(DCAPConfig(), straight_prior=1000.0)
+    out = tr._evaluate(types.SimpleNamespace(params=None), model_cfg, object(), None, configs.TrainConfig())
+    assert seen == [0.0] and out["val_dT"] == 0.0 and out["val_n"] == 3
