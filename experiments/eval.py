@@ -58,7 +58,13 @@ def trailer_vo_beta(root: str, scene_names, scene_index: np.ndarray, frame_index
     """``(N,)`` rad: the trailer cameras' articulation (:func:`runner.trailer_vo_articulation`, the
     online cue a ``data.kinematic_start="trailer_vo"`` run's prior starts from) on the frames
     ``(scene_index (N,), frame_index (N,))`` of an export whose scenes are ``scene_names``."""
-    beta = runner.trailer_vo_articulation(root, travel=travel)
+    return per_frame(runner.trailer_vo_articulation(root, travel=travel), scene_names, scene_index, frame_index)
+
+
+def per_frame(beta: dict[str, np.ndarray], scene_names, scene_index: np.ndarray, frame_index: np.ndarray
+              ) -> np.ndarray:
+    """``(N,)`` float32: ``beta`` (``{scene: (T,)}``, an articulation per clip) on the frames
+    ``(scene_index (N,), frame_index (N,))`` of an export whose scenes are ``scene_names``."""
     return np.array([beta[scene_names[int(i)]][int(f)] for i, f in zip(scene_index, frame_index)], np.float32)
 
 
@@ -185,9 +191,8 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         errors[cue_row] = metrics.pose_errors(T_cue, pred["T_gt"])
     elif cfg.data.kinematic_start == "lead_in":
         # Likewise: the kinematics over the CAN bus lead-in, what this run's prior is.
-        lead = runner.lead_in_articulation(cfg.data.root)
-        beta = np.array([lead[scene_names[int(i)]][int(f)] for i, f in zip(pred["scene_index"], pred["frame_index"])],
-                        np.float32)
+        beta = per_frame(runner.lead_in_articulation(cfg.data.root), scene_names, pred["scene_index"],
+                         pred["frame_index"])
         T_lead = trailer_vo_poses(cfg.data.root, scene_names, pred["scene_index"], pred["frame_index"],
                                   cfg.data.train_split, () if measured_geometry else known, beta)
         errors[runner.KINEMATICS_LEAD_IN] = metrics.pose_errors(T_lead, pred["T_gt"])

@@ -824,7 +824,7 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: st
     evaluations), about 15 s of fitting each on 2 cores. ``travel``: :func:`measure_trailer_vo`'s."""
     key = (os.path.abspath(root), os.path.abspath(cache), travel)
     held = _ARTICULATIONS.get(key)
-    if held is None or held[0] != _articulation_stamp(root, cache):
+    if held is None or held[0] != _vo_stamp(root, cache):
         from dcap_jax import data
 
         # Per clip a scan of a few dozen tiny steps over 3,001 candidate starts: on a GPU backend its
@@ -834,7 +834,7 @@ def trailer_vo_articulation(root: str, cache: str = TRAILER_VO_CACHE, travel: st
             others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
             increments, fit = measure_trailer_vo(train, others, cache, travel=travel)
             beta = {s.name: _trailer_vo_beta(s, increments[s.name], fit) for sp in (train, *others) for s in sp.scenes}
-        held = _ARTICULATIONS[key] = (_articulation_stamp(root, cache), beta)
+        held = _ARTICULATIONS[key] = (_vo_stamp(root, cache), beta)
     return {name: b.copy() for name, b in held[1].items()}
 
 
@@ -855,26 +855,44 @@ def lead_in_before(s: SceneData, start_shrink: float) -> float:
 def lead_in_articulation(root: str) -> dict[str, np.ndarray]:
     """``{scene: (T,)}``: :func:`lead_in_kinematics` of every scene of the export at ``root`` (train,
     val and test), its lead-in's start at the training split's :func:`fit_start_shrink`. Raises
-    ValueError, naming the file, for an export without a CAN bus lead-in."""
+    ValueError, naming the file, for an export without a CAN bus lead-in. Kept per process while
+    neither the export's splits nor its CAN bus files change, as :func:`trailer_vo_articulation`:
+    ``make train`` builds four sources of one export and evaluates twice, 14-24 s a call on 2 cores
+    (reading the three splits), so all but the first are free."""
     from dcap_jax import data
+    from dcap_jax.stt4at import schema
 
-    with jax.default_device(jax.devices("cpu")[0]):
-        train = load_split(root, "train")
-        others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
-        shrink = fit_start_shrink(train)
-        return {s.name: lead_in_kinematics(s, shrink) for sp in (train, *others) for s in sp.scenes}
+    key = os.path.abspath(root)
+    stamp = _articulation_stamp(root, os.path.join(root, schema.CAN_BUS_DIR))
+    held = _LEAD_IN.get(key)
+    if held is None or held[0] != stamp:
+        with jax.default_device(jax.devices("cpu")[0]):
+            train = load_split(root, "train")
+            others = tuple(load_split(root, s) for s in ("val", "test") if data.split_scenes(root, s))
+            shrink = fit_start_shrink(train)
+            beta = {s.name: lead_in_kinematics(s, shrink) for sp in (train, *others) for s in sp.scenes}
+        held = _LEAD_IN[key] = (stamp, beta)
+    return {name: b.copy() for name, b in held[1].items()}
 
 
-def _articulation_stamp(root: str, cache: str) -> tuple:
-    """What :func:`trailer_vo_articulation` reads that may change: the export's splits file and its
-    increments' cache files (name, size, modification time)."""
+_LEAD_IN: dict[str, tuple[tuple, dict[str, np.ndarray]]] = {}
+
+
+def _articulation_stamp(root: str, folder: str, prefix: str = "") -> tuple:
+    """What an articulation kept per process reads that may change: the export's splits file and the
+    files of ``folder`` whose names start with ``prefix`` (name, size, modification time): the
+    increments' cache files of :func:`trailer_vo_articulation`, the CAN bus files of
+    :func:`lead_in_articulation`."""
     from dcap_jax.stt4at import reader
 
-    stem = os.path.basename(os.path.abspath(root)) + "_"
     files = [os.path.join(root, reader.find_version(root), "splits.json")]
-    if os.path.isdir(cache):
-        files += sorted(os.path.join(cache, f) for f in os.listdir(cache) if f.startswith(stem))
+    if os.path.isdir(folder):
+        files += sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.startswith(prefix))
     return tuple((f, st.st_size, st.st_mtime_ns) for f in files for st in (os.stat(f),))
+
+
+def _vo_stamp(root: str, cache: str) -> tuple:
+    return _articulation_stamp(root, cache, os.path.basename(os.path.abspath(root)) + "_")
 
 
 def trailer_yaw_cue(root: str, trailer_type: str, cache: str = TRAILER_VO_CACHE, K: np.ndarray | None = None
