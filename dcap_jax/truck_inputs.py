@@ -15,6 +15,8 @@ motion dCAP's CTA receives; both must come from the same source.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dcap_jax.baselines import hitch
@@ -25,6 +27,11 @@ KINEMATIC_STARTS = ("zero", "trailer_vo", "trailer_vo_cue", "lead_in")
 streaming cue measures with the kinematics' travel. ``"lead_in"``: the GNSS-free hitch kinematics
 started before the clip, over the export's CAN bus lead-in
 (:func:`dcap_jax.baselines.runner.lead_in_articulation`; no image, no GNSS)."""
+
+
+_kinematic_prior_jit = jax.jit(hitch.kinematic_prior)
+"""Compiled once per clip length: eager, its scan compiled on every call (168 calls, 22 s on 2
+cores, for make train's two sources)."""
 
 
 def cue_travel(kinematic_start: str) -> str | None:
@@ -51,8 +58,13 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
     """
     if kinematic_start not in KINEMATIC_STARTS:
         raise ValueError(f"kinematic_start must be one of {KINEMATIC_STARTS}, got {kinematic_start!r}")
-    import jax.numpy as jnp
+    # Small per-scene arrays: on an accelerator every eager op and compile costs more than on the
+    # host (the GPU runs' untraced start-up of several minutes, session 14).
+    with jax.default_device(jax.devices("cpu")[0]):
+        return _truck_inputs(root, index, geometry_split, known_types, kinematic_start)
 
+
+def _truck_inputs(root, index, geometry_split, known_types, kinematic_start) -> dict[str, np.ndarray]:
     from dcap_jax.baselines import runner
 
     geoms = runner.workshop_geometry(root, geometry_split)
@@ -79,7 +91,7 @@ def truck_inputs(root: str, index, geometry_split: str = "train", known_types=()
         order = rows[np.argsort(index.frame_index[rows])]
         arms[order] = np.asarray(hitch.lever_arms(g))
         ego = jnp.asarray(index.prev_ego_motion[order], jnp.float32)
-        kin[order] = np.asarray(hitch.kinematic_prior(ego, g.hitch_offset, g.trailer_wheelbase))
+        kin[order] = np.asarray(_kinematic_prior_jit(ego, g.hitch_offset, g.trailer_wheelbase))
         if beta_vo is not None:
             kin[order, 0] = beta_vo[name]
     return {"arms": arms, "kin": kin}

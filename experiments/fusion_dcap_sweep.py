@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="FusionNoise.huber_dcap values (dCAP's robust update, sigma)")
     p.add_argument("--lead-in", action="store_true", help="fusion_table's --lead-in: every filter starts where the "
                                                           "CAN bus lead-in puts the trailer")
+    p.add_argument("--body-roll", action="store_true", help="fusion_table's --body-roll")
+    p.add_argument("--components", default="all",
+                   help="fusion_table's --dcap-components to try, separated by ';' (e.g. 'all;z,roll,pitch')")
     p.add_argument("--out", default="runs/fusion_v2/sweep")
     args = p.parse_args(argv)
     if args.split == "test":
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     sp = fusion_table.load_faulted(args.data, args.split, train)
     shrink = runner.fit_start_shrink(train) if args.lead_in else None
     noise0 = fusion.tune_from_split(train, lead_in_starts=fusion_table.lead_in_starts(train, shrink)
-                                    if args.lead_in else None)
+                                    if args.lead_in else None, body_roll=args.body_roll)
     T_tr, cov_tr = fusion_table.load_dcap(args.train_dcap, train)
     frame_scale = fusion.fit_dcap_frame_scale(train, T_tr, cov_tr)
     noise = {(False, False): noise0, (False, True): noise0,
@@ -78,13 +81,16 @@ def main(argv: list[str] | None = None) -> int:
             "skip": [int(x) for x in args.skip.split(",")], "inflation": [float(x) for x in args.inflation.split(",")],
             "vo_scale": [float(x) for x in args.vo_scale.split(",")],
             "huber": [float(x) for x in args.huber.split(",")],
-            "huber_dcap": [float(x) for x in args.huber_dcap.split(",")]}
+            "huber_dcap": [float(x) for x in args.huber_dcap.split(",")],
+            "components": args.components.split(";")}
     gt = sp.T_front_rear
     results = []
     for c in configs(grid):
         nz = noise[(c["error"] == "gm", c["frame_fit"])].replace(trailer_yaw=vo[1].meas_std,
                                                                  huber_trailer_yaw=c["huber"],
                                                                  huber_dcap=c["huber_dcap"])
+        if c["components"] != "all":
+            nz = nz.replace(dcap_use=fusion.dcap_components(tuple(c["components"].split(","))))
         pred, valid, diag = fusion_table.run_rows(sp, T_static, nz, dcap, cam_ok, c["inflation"], vo, c["skip"],
                                                   frame_scale if c["frame_fit"] else None, c["vo_scale"], shrink)
         summ = fusion_table.score(pred, valid, gt)

@@ -466,6 +466,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lead-in", action="store_true",
                    help="start every filter where the CAN bus lead-in (the odometry before each clip) puts the "
                         "trailer, its spread fitted on the training split; adds the lead-in kinematics row")
+    p.add_argument("--dcap-components", default="all",
+                   help="the components of dCAP's pose the filter takes (comma list of "
+                        f"{','.join(fusion.DCAP_COMPONENTS)}, or all); e.g. z,roll,pitch: only the hitch's pitch "
+                        "and roll, the articulation left to odometry and GNSS (FusionNoise.dcap_use)")
+    p.add_argument("--body-roll", action="store_true",
+                   help="model each GNSS antenna's sideways shift with the body's roll in curves "
+                        "(FusionNoise.gnss_roll_*, fitted on the training split; off: the planar model)")
     p.add_argument("--record", default=None, help="results.json to put every scenario's rows into")
     p.add_argument("--table-id", default="fusion_dcap_default_test")
     p.add_argument("--date", default=time.strftime("%Y-%m-%d"))
@@ -475,8 +482,10 @@ def main(argv: list[str] | None = None) -> int:
     train = runner.load_split(args.data, "train")
     shrink = runner.fit_start_shrink(train) if args.lead_in else None
     starts = lead_in_starts(train, shrink) if args.lead_in else None
-    noise = fusion.tune_from_split(train, lead_in_starts=starts).replace(huber_trailer_yaw=args.huber_trailer_yaw,
-                                                                         huber_dcap=args.huber_dcap)
+    noise = fusion.tune_from_split(train, lead_in_starts=starts, body_roll=args.body_roll).replace(
+        huber_trailer_yaw=args.huber_trailer_yaw, huber_dcap=args.huber_dcap)
+    if args.dcap_components != "all":
+        noise = noise.replace(dcap_use=fusion.dcap_components(tuple(args.dcap_components.split(","))))
     frame_scale = None
     if args.dcap_frame_fit:
         T_tr, cov_tr = load_dcap(args.dcap_frame_fit, train)

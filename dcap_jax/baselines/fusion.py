@@ -87,6 +87,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.scipy.linalg import block_diag
 
 from dcap_jax.baselines import hitch
 from dcap_jax.baselines.hitch import HitchGeometry
@@ -137,6 +138,12 @@ class FusionNoise:
     # The trailer cameras' yaw increment (rad per frame): the training split's spread about the
     # hitch model from the true start (runner.fit_trailer_vo; 0.9 mrad on data/default).
     trailer_yaw: float = 0.001
+    # Body roll in curves (m of each antenna's sideways shift per m/s^2 of the tractor's lateral
+    # acceleration, wheel speed times gyro; negative: a left turn rolls the body, and the antenna
+    # on its roof, to the right): tune_from_split fits them on the training split's poses. 0: the
+    # planar model, which on data/default_arc's val curves misplaces both antennas by 5-8 cm.
+    gnss_roll_tractor: float = 0.0
+    gnss_roll_trailer: float = 0.0
     # Gates: chi-square 99.9 % quantiles of 3 (each GNSS unit) and 6 (dCAP) degrees of freedom.
     gate_gnss: float = 16.27
     gate_dcap: float = 22.46
@@ -169,6 +176,10 @@ class FusionNoise:
     # share of its predicted variance that is correlated, and the time constant (s).
     dcap_corr: tuple = (0.0,) * 6
     dcap_tau: tuple = (1.0,) * 6
+    # Which of dCAP's components the filter takes (1) or leaves out (0), along DCAP_COMPONENTS
+    # (dcap_components): a left-out one is no measurement at all (its residual 0, its noise 1), not
+    # a huge variance, which float32 cannot solve beside millimetre ones.
+    dcap_use: tuple = (1.0,) * 6
 
 
 @struct.dataclass
@@ -214,17 +225,19 @@ def _rot2(a: jax.Array, v: jax.Array) -> jax.Array:
     return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
 
-def gnss_tractor_model(x: jax.Array, geom: HitchGeometry) -> jax.Array:
-    """Tractor unit's expected ``[antenna x, antenna y, heading]`` ``(3,)``."""
-    ant = x[:2] + _rot2(x[YAW], geom.T_tractor_gnss[:2, 3])
+def gnss_tractor_model(x: jax.Array, geom: HitchGeometry, shift: jax.Array | float = 0.0) -> jax.Array:
+    """Tractor unit's expected ``[antenna x, antenna y, heading]`` ``(3,)``; ``shift`` (m): the
+    antenna's sideways offset from its planar place (body roll in a curve, :func:`fuse`)."""
+    ant = x[:2] + _rot2(x[YAW], geom.T_tractor_gnss[:2, 3] + jnp.stack([0.0, shift]))
     return jnp.concatenate([ant, (x[YAW] + geo.yaw_of(geom.T_tractor_gnss[:3, :3]))[None]])
 
 
-def gnss_trailer_model(x: jax.Array, geom: HitchGeometry) -> jax.Array:
-    """Trailer unit's expected ``[antenna x, antenna y, heading]`` ``(3,)`` (planar hitch)."""
+def gnss_trailer_model(x: jax.Array, geom: HitchGeometry, shift: jax.Array | float = 0.0) -> jax.Array:
+    """Trailer unit's expected ``[antenna x, antenna y, heading]`` ``(3,)`` (planar hitch); ``shift``
+    as for :func:`gnss_tractor_model`, sideways in the trailer's frame."""
     yaw_tl = x[YAW] - x[BETA]
     hitch_xy = x[:2] + _rot2(x[YAW], geom.hitch_in_tractor[:2])
-    ant = hitch_xy + _rot2(yaw_tl, geom.T_trailer_gnss[:2, 3] - geom.kingpin_in_trailer[:2])
+    ant = hitch_xy + _rot2(yaw_tl, geom.T_trailer_gnss[:2, 3] - geom.kingpin_in_trailer[:2] + jnp.stack([0.0, shift]))
     return jnp.concatenate([ant, (yaw_tl + geo.yaw_of(geom.T_trailer_gnss[:3, :3]))[None]])
 
 
@@ -437,11 +450,13 @@ def _odometry_intervals(speed: jax.Array, yaw_rate: jax.Array) -> tuple[jax.Arra
     return odo, jnp.all(jnp.isfinite(odo), -1)
 
 
-def _unit_measurement(unit: GnssImu | None, T: int, dtype) -> tuple[jax.Array, jax.Array]:
+def _unit_measurement(unit: GnssImu | None, lateral_accel: jax.Array, T: int, dtype) -> tuple[jax.Array, jax.Array]:
+    """``z (T, 4)``: antenna x, y, heading, then the tractor's lateral acceleration (m/s^2, 0 where
+    the odometry is missing) that the roll model reads; valid where the fix is finite."""
     if unit is None:
-        return jnp.full((T, 3), jnp.nan, dtype), jnp.zeros(T, bool)
+        return jnp.full((T, 4), jnp.nan, dtype), jnp.zeros(T, bool)
     z = jnp.concatenate([unit.position[:, :2], unit.heading[:, None]], -1).astype(dtype)
-    return z, jnp.all(jnp.isfinite(z), -1)
+    return jnp.concatenate([z, lateral_accel[:, None]], -1), jnp.all(jnp.isfinite(z), -1)
 
 
 def laplace_variance(log_scale: jax.Array, temperature: float = 1.0) -> jax.Array:
@@ -491,8 +506,10 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     if speed.shape != (T,) or jnp.shape(yaw_rate) != (T,):
         raise ValueError(f"speed and yaw_rate must both be (T,), got {speed.shape} and {jnp.shape(yaw_rate)}")
     odo, odo_ok = _odometry_intervals(speed, jnp.asarray(yaw_rate, dtype))
-    z_tr, v_tr = _unit_measurement(tractor, T, dtype)
-    z_tl, v_tl = _unit_measurement(trailer, T, dtype)
+    # The lateral acceleration at each frame's own odometry sample (the interval's end).
+    a_lat = jnp.where(odo_ok, odo[:, 2] * odo[:, 3], 0.0)
+    z_tr, v_tr = _unit_measurement(tractor, a_lat, T, dtype)
+    z_tl, v_tl = _unit_measurement(trailer, a_lat, T, dtype)
     if dcap_pose is None:
         dcap_pose, dcap_cov = jnp.full((T, 4, 4), jnp.nan, dtype), jnp.broadcast_to(jnp.eye(6, dtype=dtype), (T, 6, 6))
     elif dcap_cov is None:
@@ -530,17 +547,22 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     factor = jnp.concatenate([jnp.ones((1, 6), dtype), phi * jnp.sqrt(var[1:] / var[:-1])])
     q_err = jnp.concatenate([jnp.zeros((1, 6), dtype), corr * var[1:] * (1.0 - phi**2)])
     R_dcap = dcap_cov * ((1.0 - corr)[:, None] * (1.0 - corr)[None, :]) ** 0.5 * weight[:, None, None]
+    # pose_residual's camera axes -> DCAP_COMPONENTS' vehicle axes (orthonormal: the same
+    # information and gate, where every component is used).
+    B = block_diag(geom.T_tractor_front[:3, :3], geom.T_trailer_rear[:3, :3]).astype(dtype)
+    use = jnp.broadcast_to(jnp.asarray(noise.dcap_use, dtype), (6,)) > 0.5
+    R_dcap = jnp.where(use[:, None] & use[None, :], B @ R_dcap @ B.T, jnp.eye(6, dtype=dtype))
 
     angle3 = jnp.array([False, False, True])
 
-    def r_gnss(model):
+    def r_gnss(model, roll_gain):
         def r(x, z):
-            y = jnp.where(jnp.isfinite(z), z, 0.0) - model(x, geom)
+            y = jnp.where(jnp.isfinite(z[:3]), z[:3], 0.0) - model(x, geom, roll_gain * z[3])
             return jnp.where(angle3, geo.wrap_angle(y), y)
         return r
 
     def r_dcap(x, z):
-        return pose_residual(z, front_rear_of_state(x, geom)) - x[DCAP_ERR]
+        return jnp.where(use, B @ (pose_residual(z, front_rear_of_state(x, geom)) - x[DCAP_ERR]), 0.0)
 
     R_gnss = jnp.diag(jnp.array([noise.gnss_pos**2, noise.gnss_pos**2, noise.gnss_heading**2], dtype))
     R_yaw = jnp.reshape(jnp.asarray(noise.trailer_yaw, dtype) ** 2, (1, 1))
@@ -564,7 +586,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     def run(x_init, P_init):
         return gated_ekf(
             lambda x, u: predict_state(x, u, geom, dt),
-            (r_gnss(gnss_tractor_model), r_gnss(gnss_trailer_model), r_dcap,
+            (r_gnss(gnss_tractor_model, noise.gnss_roll_tractor), r_gnss(gnss_trailer_model, noise.gnss_roll_trailer),
+             r_dcap,
              lambda x, z: trailer_yaw_residual(x, z, geom, dt)),
             x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap, R_yaw), us,
             (z_tr, z_tl, dcap_pose, z_yaw), (v_tr, v_tl, v_dc, v_yaw),
@@ -664,7 +687,7 @@ def dcap_covariance_weight(ok: jax.Array, config: CameraHealthConfig = CameraHea
 
 
 def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: bool = True,
-                    lead_in_starts: dict[str, float] | None = None) -> FusionNoise:
+                    lead_in_starts: dict[str, float] | None = None, body_roll: bool = False) -> FusionNoise:
     """:class:`FusionNoise` measured on a split's scenes (pass the TRAINING split only).
 
     ``train``: :class:`dcap_jax.baselines.runner.Split`. Per quantity, against the ground truth
@@ -677,17 +700,26 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
     :func:`steady_state_bound`, the share of the clips within it that do and their spread about
     it, and the share of the steady state the other clips start at, least squares about the
     articulation prior's mean, :func:`hitch.fit_start_shrink`; else, as until 2026-12-24, one
-    share over all clips and no shift of the prior) and the pitch/roll step. Gates stay the
+    share over all clips and no shift of the prior), the pitch/roll step and each GNSS antenna's
+    sideways shift per m/s^2 of the tractor's lateral acceleration (``gnss_roll_*``: the body's
+    roll in curves, least squares over the truth's 3-D antenna places; with ``body_roll``). Gates stay the
     chi-square quantiles. Each std is floored at ``floor``'s value / 4 (default
     :class:`FusionNoise`) so a noise-free export does not make a filter that trusts a source
     absolutely. ``lead_in_starts`` (``{scene: rad}``, every training scene's articulation at frame 0
-    from its lead-in, what ``fuse(beta_start=...)`` takes): ``beta_std`` is then their RMS error
-    and the steady-state hypothesis is off.
+    from its lead-in, what ``fuse(beta_start=...)`` takes): ``beta_std`` is then their RMS error,
+    floored as the steady-state start's spread (the same kind of start; until 2026-12-25 it was
+    floored at the wide prior's 0.1 rad, 37 times data/default_arc's 2.7 mrad, which let the
+    GNSS headings pull an articulation the lead-in already knew), and the steady-state hypothesis
+    is off. ``body_roll`` fits the antennas' sideways shift with the body's roll (``gnss_roll_*``);
+    off by default: on data/default_arc's val split it takes the 5-8 cm misfit out of the curves'
+    fixes at the truth, yet the filter is 3 % worse with it (runs/gnss_diag/RULE.md), so the planar
+    model stays the default.
     """
     floor = floor or FusionNoise()
     idx = train.index
     acc: dict[str, list] = {k: [] for k in ("pos", "head", "gyro", "bias", "speed", "scale", "beta", "xy",
-                                            "pr", "dpr", "art", "ss", "ss_at")}
+                                            "pr", "dpr", "art", "ss", "ss_at", "a_lat", "shift_tractor",
+                                            "shift_trailer")}
 
     def f64(a):
         return np.asarray(a, np.float64)
@@ -698,10 +730,16 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
         T_tt = f64(g.T_tractor_front) @ s.T_front_rear @ np.linalg.inv(f64(g.T_trailer_rear))
         T_g_tl = T_g_tr @ T_tt
         yaw_tr = np.unwrap(np.arctan2(T_g_tr[:, 1, 0], T_g_tr[:, 0, 0]))
-        for unit, T_body, T_mount in ((s.tractor, T_g_tr, g.T_tractor_gnss), (s.trailer, T_g_tl, g.T_trailer_gnss)):
+        acc["a_lat"].append(np.asarray(s.speed) * np.asarray(s.yaw_rate))
+        for unit, T_body, T_mount, name in ((s.tractor, T_g_tr, g.T_tractor_gnss, "tractor"),
+                                            (s.trailer, T_g_tl, g.T_trailer_gnss, "trailer")):
+            T_ant = T_body @ f64(T_mount)
+            # The antenna's sideways offset from where the planar model puts it (the body's roll).
+            yaw_b = np.arctan2(T_body[:, 1, 0], T_body[:, 0, 0])
+            off = T_ant[:, :2, 3] - T_body[:, :2, 3]
+            acc["shift_" + name].append(-np.sin(yaw_b) * off[:, 0] + np.cos(yaw_b) * off[:, 1] - f64(T_mount)[1, 3])
             if unit is None:
                 continue
-            T_ant = T_body @ f64(T_mount)
             acc["pos"].append((np.asarray(unit.position)[:, :2] - T_ant[:, :2, 3]).ravel())
             acc["head"].append(np.asarray(geo.wrap_angle(np.asarray(unit.heading)
                                                          - np.arctan2(T_ant[:, 1, 0], T_ant[:, 0, 0]))))
@@ -745,6 +783,12 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
         return max(value, getattr(floor, name) / 4.0)
 
     pr = cat["pr"].reshape(-1, 2)
+    a_lat = cat["a_lat"]
+    ok_a = np.isfinite(a_lat)
+
+    def roll_gain(shift):  # least squares through the origin: shift = gain * a_lat
+        return float(a_lat[ok_a] @ shift[ok_a] / max(a_lat[ok_a] @ a_lat[ok_a], 1e-9))
+
     # Clips that start within 30 mrad of their steady state (turning into or out of a curve, or
     # reversing, do not): their share and spread (the rest fall back to the wide prior).
     ss = cat["ss"]
@@ -762,7 +806,7 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
         missing = sorted({sc.name for sc in train.scenes} - set(lead_in_starts))
         if missing:
             raise ValueError(f"tune_from_split: lead_in_starts lacks the training scenes {missing[:5]}")
-        beta_std = at_least(rms([lead_in_starts[sc.name] - sc.articulation[0] for sc in train.scenes]), "beta_std")
+        beta_std = at_least(rms([lead_in_starts[sc.name] - sc.articulation[0] for sc in train.scenes]), "beta_ss_std")
         at_ss = np.zeros_like(at_ss)
     return floor.replace(
         beta_ss_max=ss_max, beta_ss_share=float(np.sum(at_ss) / max(np.sum(within), 1)), beta_ss_gain=gain,
@@ -776,6 +820,8 @@ def tune_from_split(train, floor: FusionNoise | None = None, start_by_curve: boo
         beta_process=at_least(rms(cat["beta"]), "beta_process"),
         pos_process=at_least(rms(cat["xy"]), "pos_process"),
         beta_mean=beta_mean, beta_std=beta_std,
+        gnss_roll_tractor=roll_gain(cat["shift_tractor"]) if body_roll else 0.0,
+        gnss_roll_trailer=roll_gain(cat["shift_trailer"]) if body_roll else 0.0,
         # Medians: GNSS cannot see pitch/roll, so without dCAP the estimate is this prior; most scenes
         # are flat (hitch pitch 0) and a few sloped ones drag the mean off all of them.
         pitch_mean=float(np.median(pr[:, 1])), roll_mean=float(np.median(pr[:, 0])),
@@ -908,6 +954,25 @@ def inflate_dcap_by_frame(cov: np.ndarray, frame_index: np.ndarray, factors: np.
     (:func:`fit_dcap_frame_scale`; the correlations kept: ``C_ij sqrt(f_i f_j)``). ``-> (N, 6, 6)``."""
     r = np.sqrt(np.asarray(factors, np.float64)[dcap_frame_bin(frame_index, edges)])  # (N, 6)
     return np.asarray(cov, np.float64) * r[:, :, None] * r[:, None, :]
+
+
+DCAP_COMPONENTS = ("x", "y", "z", "roll", "pitch", "yaw")
+"""The axes :class:`FusionNoise` ``dcap_use`` selects dCAP's pose components along: its
+translation residual in the tractor's axes (x forward, y left, z up) and its rotation residual in
+the trailer's (about x: the hitch's roll; y: its pitch; z: its yaw, the articulation), the
+:func:`pose_residual` vector rotated out of the two cameras' axes (which are tilted: CAM_BACK's z
+carries a sixth of the yaw on the export's rig)."""
+
+
+def dcap_components(keep: tuple[str, ...]) -> tuple[float, ...]:
+    """:class:`FusionNoise` ``dcap_use`` that takes only the components ``keep`` (names of
+    :data:`DCAP_COMPONENTS`) of dCAP's pose, e.g. ``("z", "roll", "pitch")``: the hitch's pitch and
+    roll and the height they give the rear camera, the articulation left to odometry and GNSS.
+    Raises ValueError for an unknown or empty choice."""
+    unknown = sorted(set(keep) - set(DCAP_COMPONENTS))
+    if unknown or not keep:
+        raise ValueError(f"dCAP components to keep must be a non-empty subset of {DCAP_COMPONENTS}, got {keep}")
+    return tuple(float(c in keep) for c in DCAP_COMPONENTS)
 
 
 def scene_inputs(scene, beta_start: float | None = None) -> dict:

@@ -235,7 +235,7 @@ def _measure(index, tables, tokens_of, trailer_type, names,
         raw[name] = (rows, toks, T_g_tractor, units)
         if name not in fit_names:
             continue
-        T_g_trailer = np.stack([_pose(trailer_of[t]) for t in toks])
+        T_g_trailer = _poses([trailer_of[t] for t in toks])
         T_tractor_trailer = np.linalg.solve(T_g_tractor, T_g_trailer)
         acc = per_type.setdefault(trailer_type(name),
                                   {"rel": [], "rear": [], "front": [], "gnss_tr": [], "gnss_tl": []})
@@ -353,9 +353,15 @@ def _wheel_speed(tables) -> dict[str, float]:
 
 
 def _pose(rec: dict) -> np.ndarray:
-    with jax.enable_x64(True):
-        return np.asarray(geo.se3_from_quat(jnp.asarray(rec["rotation"], jnp.float64),
-                                            jnp.asarray(rec["translation"], jnp.float64)))
+    return _poses([rec])[0]
+
+
+def _poses(recs: list[dict]) -> np.ndarray:
+    """``(N, 4, 4)`` float64 of pose records (rotation, translation), in one call: one eager call
+    per record cost 3 ms on the CPU and more on an accelerator, 5,760 of them per export."""
+    with jax.enable_x64(True), jax.default_device(jax.devices("cpu")[0]):
+        return np.asarray(geo.se3_from_quat(jnp.asarray([r["rotation"] for r in recs], jnp.float64),
+                                            jnp.asarray([r["translation"] for r in recs], jnp.float64)))
 
 
 def static_per_trailer_type(train: Split, trailer_types=()) -> dict[str, np.ndarray]:

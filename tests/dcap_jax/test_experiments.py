@@ -770,7 +770,11 @@ def test_lead_in_row_reads_the_can_bus_before_the_clip(export_root, tmp_path):
     starts = {sc.name: float(runner.lead_in_kinematics(sc, 0.0)[0]) for sc in train.scenes}
     nz = fusion.tune_from_split(train, lead_in_starts=starts)
     rms = np.sqrt(np.mean([(starts[sc.name] - sc.articulation[0]) ** 2 for sc in train.scenes]))
-    assert nz.beta_std == pytest.approx(max(rms, fusion.FusionNoise().beta_std / 4)) and nz.beta_ss_share == 0.0
+    # Floored as the steady-state start's spread, not the wide prior's (0.1 rad let GNSS headings pull it).
+    assert nz.beta_std == pytest.approx(max(rms, fusion.FusionNoise().beta_ss_std / 4)) and nz.beta_ss_share == 0.0
+    # The simulator's body rolls out of a curve: both roof antennas move to its outside.
+    rolled = fusion.tune_from_split(train, lead_in_starts=starts, body_roll=True)
+    assert rolled.gnss_roll_tractor < 0 and rolled.gnss_roll_trailer < 0 and nz.gnss_roll_tractor == 0.0
     with pytest.raises(ValueError, match="lacks the training scenes"):
         fusion.tune_from_split(train, lead_in_starts={})
     # The streaming cue, fed the lead-in and then the clip, gives the same articulation.

@@ -669,3 +669,57 @@ def test_the_filter_starts_where_the_lead_in_puts_the_trailer():
     err_lead = np.abs(np.asarray(lead.x[:, fusion.BETA]) - beta)
     err_cold = np.abs(np.asarray(cold.x[:, fusion.BETA]) - beta)
     assert err_lead.max() < 0.01 and err_cold[:10].min() > 0.1, (err_lead.max(), err_cold[:10].min())
+
+
+def test_body_roll_model_takes_the_antennas_sideways_shift_out_of_the_articulation():
+    """The tractor's roof antenna shifted sideways by the body's roll in the slalom's curves
+    (``gain`` m per m/s^2 of the measured lateral acceleration, wheel speed times gyro; the trailer
+    rolls less, here not at all): with the roll gain the filter is back to the articulation a
+    planar truck's fixes give; the planar model turns the shift into articulation."""
+    gain = -0.1
+    geom, truth, speed, yaw_rate, tractor, trailer = _scene(turn=0.3, seed=3)
+    shift = gain * np.asarray(speed) * np.asarray(yaw_rate)
+    yaw = truth["yaw"]
+    pos = np.asarray(tractor.position) + np.stack([-np.sin(yaw) * shift, np.cos(yaw) * shift, 0 * yaw], -1)
+    rolled = tractor.replace(position=jnp.asarray(pos, jnp.float32))
+    planar = fusion.FusionNoise()
+    roll = planar.replace(gnss_roll_tractor=gain)
+    settled = slice(20, None)
+
+    def err(noise, tr):
+        out = _fuse(speed, yaw_rate, geom, noise, tractor=tr, trailer=trailer)
+        return np.abs(np.asarray(out.x[:, fusion.BETA]) - truth["beta"])[settled].mean()
+
+    assert np.abs(shift).max() > 0.15
+    clean, with_roll, without = err(planar, tractor), err(roll, rolled), err(planar, rolled)
+    assert with_roll == pytest.approx(clean, rel=0.05, abs=2e-4), (with_roll, clean)
+    assert without > 2.0 * with_roll, (without, with_roll)
+
+
+def test_keeping_dcaps_pitch_and_roll_only_leaves_the_articulation_to_gnss():
+    """A dCAP whose articulation is off by 0.01 rad all clip long, its 3 deg hitch pitch right: fused
+    whole, it drags the articulation; kept to its height, roll and pitch the articulation is GNSS's
+    and odometry's, and the pitch still comes from dCAP. The cameras are mounted as the export's
+    (OpenCV, the rear one looking back), tilted 10 deg down: the components are the vehicles' axes,
+    not the cameras'. An unknown component name is refused."""
+    geom, truth, speed, yaw_rate, tractor, trailer = _scene(seed=5)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    geom = geom.replace(T_tractor_front=f32(geo.look_at_cv(f32([4.0, 0.0, 2.5]), f32([10.0, 0.0, 1.44]))),
+                        T_trailer_rear=f32(geo.look_at_cv(f32([-1.0, 0.0, 3.0]), f32([-10.0, 0.0, 1.41]))))
+    T = speed.shape[0]
+    x_bad = jnp.asarray(np.stack([truth["px"], truth["py"], truth["yaw"], truth["beta"] + 0.01, np.full(T, 0.05),
+                                  np.zeros(T), np.ones(T), np.zeros(T)], -1), jnp.float32)
+    T_dcap = jax.vmap(fusion.front_rear_of_state, in_axes=(0, None))(x_bad, geom)
+    var = np.broadcast_to(np.asarray([0.01**2] * 3 + [0.001**2] * 3), (T, 6))
+    whole = fusion.FusionNoise()
+    pitch_roll = whole.replace(dcap_use=fusion.dcap_components(("z", "roll", "pitch")))
+    assert pitch_roll.dcap_use == (0.0, 0.0, 1.0, 1.0, 1.0, 0.0)
+    e = {}
+    for name, noise in (("whole", whole), ("pitch_roll", pitch_roll)):
+        out = _fuse(speed, yaw_rate, geom, noise, tractor=tractor, trailer=trailer, dcap_pose=T_dcap,
+                    dcap_cov=jnp.asarray(var, jnp.float32))
+        e[name] = float(np.mean(np.abs(np.asarray(out.x[20:, fusion.BETA]) - truth["beta"][20:])))
+        assert abs(float(out.x[-1, fusion.PITCH]) - 0.05) < 0.005, name
+    assert e["whole"] > 0.006 and e["pitch_roll"] < 0.3 * e["whole"], e
+    with pytest.raises(ValueError, match="subset"):
+        fusion.dcap_components(("ty",))
