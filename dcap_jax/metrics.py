@@ -241,26 +241,60 @@ def fit_temperature(error, scale) -> float:
     return float(np.mean(np.abs(error) / scale))
 
 
-def laplace_coverage(error, scale, levels: Sequence[float] = (0.68, 0.95)) -> dict[str, dict[str, float]]:
+def _region_scores(error: np.ndarray, scale: np.ndarray, level: float) -> dict[str, np.ndarray]:
+    """Per frame, how far out each region of :func:`laplace_coverage` at ``level`` would have to be
+    grown to hold its error: ``|e_i| / radius_i`` per component, ``‖e‖ / radius`` for the norms."""
+    out = {name: np.abs(error[:, i]) / laplace_radius(scale[:, i], level) for i, name in enumerate(ERROR6_NAMES)}
+    for name, sl in (("t_norm", slice(0, 3)), ("r_norm", slice(3, 6))):
+        out[name] = np.linalg.norm(error[:, sl], axis=-1) / laplace_norm_radius(scale[:, sl], level)
+    return out
+
+
+def level_temperatures(error, scale, levels: Sequence[float] = (0.68, 0.95)) -> dict[str, dict[float, float]]:
+    """``{region name: {level: tau}}``: per region of :func:`laplace_coverage` and per level, the
+    factor on its radius that holds ``level`` of these frames' errors (split conformal: the
+    ``ceil((n + 1) level) / n`` quantile of :func:`_region_scores`, so exchangeable new frames fall
+    inside at least ``level`` of the time). One temperature (:func:`fit_temperature`) matches the
+    Laplace scale; a network's errors have heavier tails than its Laplace, so its 95 % region
+    needs more than its 68 % one. Fit on validation frames only. ``error``, ``scale`` ``(N, 6)``."""
+    error, scale = np.asarray(error, np.float64), np.asarray(scale, np.float64)
+    if error.ndim != 2 or error.shape[1] != 6 or scale.shape != error.shape or len(error) == 0:
+        raise ValueError(f"error and scale must both be (N, 6) with N > 0, got {error.shape} and {scale.shape}")
+    n = len(error)
+    out: dict[str, dict[float, float]] = {}
+    for p in levels:
+        k = min(int(np.ceil((n + 1) * p)), n)
+        for name, sc in _region_scores(error, scale, p).items():
+            out.setdefault(name, {})[p] = float(np.sort(sc)[k - 1])
+    return out
+
+
+def laplace_coverage(error, scale, levels: Sequence[float] = (0.68, 0.95),
+                     temperatures: dict[str, dict[float, float]] | None = None) -> dict[str, dict[str, float]]:
     """Share of frames inside the predicted regions, per component and for the translation and
     rotation norms. ``error (N, 6)`` (:func:`pose_error6`), ``scale (N, 6)`` Laplace scales.
 
     Component ``i``: ``|e_i| <= laplace_radius(b_i, p)`` (the central interval). ``t_norm`` /
     ``r_norm``: ``‖e_t‖ <= laplace_norm_radius(b_t, p)``, the ball holding ``p`` of the predicted
     3-D distribution. Returns ``{name: {"in68": share, "in95": share, "mean_scale": mean b}}``
-    (norms: mean radius of the first level).
+    (norms: mean radius of the first level). ``temperatures`` (:func:`level_temperatures`) grows
+    each region's radius by its own factor per level.
     """
     error, scale = np.asarray(error, np.float64), np.asarray(scale, np.float64)
     if error.ndim != 2 or error.shape[1] != 6 or scale.shape != error.shape:
         raise ValueError(f"error and scale must both be (N, 6), got {error.shape} and {scale.shape}")
+    def tau(name, p):
+        return 1.0 if temperatures is None else temperatures[name][p]
+
     out = {}
     for i, name in enumerate(ERROR6_NAMES):
-        out[name] = {f"in{round(100 * p)}": float(np.mean(np.abs(error[:, i]) <= laplace_radius(scale[:, i], p)))
+        out[name] = {f"in{round(100 * p)}": float(np.mean(np.abs(error[:, i])
+                                                          <= tau(name, p) * laplace_radius(scale[:, i], p)))
                      for p in levels}
         out[name]["mean_scale"] = float(np.mean(scale[:, i]))
     for name, sl in (("t_norm", slice(0, 3)), ("r_norm", slice(3, 6))):
         norm = np.linalg.norm(error[:, sl], axis=-1)
         radii = dict(zip(levels, laplace_norm_radius(scale[:, sl], list(levels))))
-        out[name] = {f"in{round(100 * p)}": float(np.mean(norm <= radii[p])) for p in levels}
-        out[name]["mean_scale"] = float(np.mean(radii[levels[0]]))
+        out[name] = {f"in{round(100 * p)}": float(np.mean(norm <= tau(name, p) * radii[p])) for p in levels}
+        out[name]["mean_scale"] = float(np.mean(tau(name, levels[0]) * radii[levels[0]]))
     return out

@@ -9,10 +9,13 @@ pose error, :func:`dcap_jax.metrics.pose_error6`'s order):
 
 1. validation split: the single temperature ``tau = mean(|e| / b)`` that minimises the Laplace NLL
    (:func:`dcap_jax.metrics.fit_temperature`); nothing is fitted on the test split;
+   and, per region and level, the factor on its radius that holds that share of the val frames
+   (:func:`dcap_jax.metrics.level_temperatures`, split conformal: a network's errors have heavier
+   tails than its Laplace, so one temperature that fits the 68 % region leaves the 95 % one short);
 2. test split (``--split``): the share of frames inside the predicted 68 % and 95 % regions, per
    component (central Laplace interval) and for the translation and rotation norms (the ball that
-   holds that share of the predicted 3-D distribution), with the raw scales and with ``tau b``
-   (:func:`dcap_jax.metrics.laplace_coverage`);
+   holds that share of the predicted 3-D distribution), with the raw scales, with ``tau b``
+   (:func:`dcap_jax.metrics.laplace_coverage`) and with the per-level factors;
 3. dCAP predictions for :mod:`experiments.fusion_table` (``--dcap <out>/dcap``):
    ``clean.npz`` on the clean test split and one file per camera fault scenario (and
    ``<out>/dcap_val/clean.npz`` on the val split, where the fusion's choices are made, and with
@@ -70,7 +73,10 @@ def coverage_rows(cov: dict, label: str) -> list[dict]:
 
 
 def markdown(result: dict) -> str:
-    lines = [f"Temperature (val, {result['val_frames']} frames): {result['temperature']:.3f}", "",
+    per_level = "; ".join(f"{name} {' / '.join(f'{t:.2f}' for t in taus.values())}"
+                          for name, taus in result["level_temperatures"].items() if name.endswith("norm"))
+    lines = [f"Temperature (val, {result['val_frames']} frames): {result['temperature']:.3f}; per level "
+             f"(68 % / 95 %, val quantiles): {per_level}", "",
              "| Scales | Scenario | Component | inside 68 % | inside 95 % | mean scale |",
              "|---|---|---|---:|---:|---:|"]
     for scen, entry in result["scenarios"].items():
@@ -91,6 +97,10 @@ def calibration_record(result: dict, table_id: str, split: str, data: str, comma
                f"= {tau:.3f}; nothing fitted on {split}.",
                "Component regions: the central Laplace interval |e_i| <= -b_i log(1 - p); t_norm / r_norm: "
                "the ball holding p of the predicted 3-D distribution (Monte Carlo radius).",
+               "Per level (val quantiles): each region's radius grown by the factor that holds its level of "
+               "the val frames (metrics.level_temperatures, split conformal), per component and norm: "
+               + "; ".join(f"{name} {' / '.join(f'{t:.2f}' for t in taus.values())}"
+                           for name, taus in result["level_temperatures"].items()) + ".",
                "Camera scenarios: the failed camera (camera-health check) masked out of dCAP's input."])
 
 
@@ -117,14 +127,16 @@ def main(argv: list[str] | None = None) -> int:
 
     val = run_outputs(args.run, runner.load_split(args.data, "val"))
     tau = metrics.fit_temperature(val["error"], val["scale"])
-    log.info("temperature %.3f from %d val frames", tau, len(val["error"]))
+    temps = metrics.level_temperatures(val["error"], val["scale"], LEVELS)
+    log.info("temperature %.3f from %d val frames; per level %s", tau, len(val["error"]), temps)
     dcap_dir = os.path.join(args.out, "dcap")
     os.makedirs(dcap_dir, exist_ok=True)
     save_predictions(os.path.join(args.out, "dcap_val", "clean.npz"), val, runner.load_split(args.data, "val"), tau)
     train = runner.load_split(args.data, "train")
     if args.train_predictions:
         save_predictions(os.path.join(args.out, "dcap_train", "clean.npz"), run_outputs(args.run, train), train, tau)
-    result = {"run": args.run, "temperature": tau, "val_frames": len(val["error"]), "scenarios": {}}
+    result = {"run": args.run, "temperature": tau, "val_frames": len(val["error"]), "scenarios": {},
+              "level_temperatures": {name: {str(p): t for p, t in taus.items()} for name, taus in temps.items()}}
     result["scenarios"]["val"] = {"rows": coverage_rows(metrics.laplace_coverage(val["error"], val["scale"], LEVELS),
                                                         "raw")}
     cases = [("clean", args.data)] + [(s, fusion_table.faulted_root(args.faults, args.data, args.split, s, args.seed))
@@ -135,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         out = run_outputs(args.run, sp, cam_ok)
         scaled = tau * out["scale"]
         rows = (coverage_rows(metrics.laplace_coverage(out["error"], out["scale"], LEVELS), "raw")
-                + coverage_rows(metrics.laplace_coverage(out["error"], scaled, LEVELS), f"calibrated (tau {tau:.2f})"))
+                + coverage_rows(metrics.laplace_coverage(out["error"], scaled, LEVELS), f"calibrated (tau {tau:.2f})")
+                + coverage_rows(metrics.laplace_coverage(out["error"], out["scale"], LEVELS, temps),
+                                "per level (val quantiles)"))
         summary = metrics.summarize(metrics.pose_errors(out["T_pred"], sp.T_front_rear))
         result["scenarios"][scenario] = {"rows": rows, "pose": summary,
                                          "camera_flagged": None if cam_ok is None else int((~cam_ok).sum())}

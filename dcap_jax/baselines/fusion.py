@@ -177,8 +177,10 @@ class FusionNoise:
     dcap_corr: tuple = (0.0,) * 6
     dcap_tau: tuple = (1.0,) * 6
     # Which of dCAP's components the filter takes (1) or leaves out (0), along DCAP_COMPONENTS
-    # (dcap_components): a left-out one is no measurement at all (its residual 0, its noise 1), not
-    # a huge variance, which float32 cannot solve beside millimetre ones.
+    # (dcap_components), on frames where a GNSS unit reports; on frames without a fix every
+    # component is taken (dCAP is then the only source of what GNSS would have given). A left-out
+    # component is no measurement at all (its residual 0, its noise 1), not a huge variance, which
+    # float32 cannot solve beside millimetre ones.
     dcap_use: tuple = (1.0,) * 6
 
 
@@ -550,8 +552,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
     # pose_residual's camera axes -> DCAP_COMPONENTS' vehicle axes (orthonormal: the same
     # information and gate, where every component is used).
     B = block_diag(geom.T_tractor_front[:3, :3], geom.T_trailer_rear[:3, :3]).astype(dtype)
-    use = jnp.broadcast_to(jnp.asarray(noise.dcap_use, dtype), (6,)) > 0.5
-    R_dcap = jnp.where(use[:, None] & use[None, :], B @ R_dcap @ B.T, jnp.eye(6, dtype=dtype))
+    use = (jnp.broadcast_to(jnp.asarray(noise.dcap_use, dtype), (6,)) > 0.5)[None] | ~(v_tr | v_tl)[:, None]  # (T, 6)
+    R_dcap = jnp.where(use[:, :, None] & use[:, None, :], B @ R_dcap @ B.T, jnp.eye(6, dtype=dtype))
 
     angle3 = jnp.array([False, False, True])
 
@@ -562,7 +564,8 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
         return r
 
     def r_dcap(x, z):
-        return jnp.where(use, B @ (pose_residual(z, front_rear_of_state(x, geom)) - x[DCAP_ERR]), 0.0)
+        pose, used = z
+        return jnp.where(used, B @ (pose_residual(pose, front_rear_of_state(x, geom)) - x[DCAP_ERR]), 0.0)
 
     R_gnss = jnp.diag(jnp.array([noise.gnss_pos**2, noise.gnss_pos**2, noise.gnss_heading**2], dtype))
     R_yaw = jnp.reshape(jnp.asarray(noise.trailer_yaw, dtype) ** 2, (1, 1))
@@ -590,7 +593,7 @@ def fuse(speed: jax.Array, yaw_rate: jax.Array, geom: HitchGeometry, noise: Fusi
              r_dcap,
              lambda x, z: trailer_yaw_residual(x, z, geom, dt)),
             x_init, P_init, jnp.zeros((n, n), dtype), (R_gnss, R_gnss, R_dcap, R_yaw), us,
-            (z_tr, z_tl, dcap_pose, z_yaw), (v_tr, v_tl, v_dc, v_yaw),
+            (z_tr, z_tl, (dcap_pose, use), z_yaw), (v_tr, v_tl, v_dc, v_yaw),
             (noise.gate_gnss, noise.gate_gnss, noise.gate_dcap, noise.gate_trailer_yaw),
             hold_Q=hold_noise(noise).astype(dtype), u_valid=odo_ok,
             Q_fn=lambda x, u: process_cov(x, u, noise, geom, dt), with_loglik=True,

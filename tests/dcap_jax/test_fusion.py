@@ -698,8 +698,8 @@ def test_body_roll_model_takes_the_antennas_sideways_shift_out_of_the_articulati
 
 def test_keeping_dcaps_pitch_and_roll_only_leaves_the_articulation_to_gnss():
     """A dCAP whose articulation is off by 0.01 rad all clip long, its 3 deg hitch pitch right: fused
-    whole, it drags the articulation; kept to its height, roll and pitch the articulation is GNSS's
-    and odometry's, and the pitch still comes from dCAP. The cameras are mounted as the export's
+    whole, it drags the articulation; kept to its height, roll and pitch while GNSS reports, the
+    articulation is GNSS's and odometry's, and the pitch still comes from dCAP. The cameras are mounted as the export's
     (OpenCV, the rear one looking back), tilted 10 deg down: the components are the vehicles' axes,
     not the cameras'. An unknown component name is refused."""
     geom, truth, speed, yaw_rate, tractor, trailer = _scene(seed=5)
@@ -721,5 +721,9 @@ def test_keeping_dcaps_pitch_and_roll_only_leaves_the_articulation_to_gnss():
         e[name] = float(np.mean(np.abs(np.asarray(out.x[20:, fusion.BETA]) - truth["beta"][20:])))
         assert abs(float(out.x[-1, fusion.PITCH]) - 0.05) < 0.005, name
     assert e["whole"] > 0.006 and e["pitch_roll"] < 0.3 * e["whole"], e
+    # Without a fix, every component is dCAP's again: the same filter as taking it whole.
+    out = [_fuse(speed, yaw_rate, geom, noise, dcap_pose=T_dcap, dcap_cov=jnp.asarray(var, jnp.float32))
+           for noise in (whole, pitch_roll)]
+    np.testing.assert_allclose(np.asarray(out[0].x), np.asarray(out[1].x), atol=1e-6)
     with pytest.raises(ValueError, match="subset"):
         fusion.dcap_components(("ty",))

@@ -169,6 +169,27 @@ def test_laplace_regions_cover_their_nominal_share():
                                rtol=1e-5)
 
 
+def test_level_temperatures_cover_heavy_tails_on_new_frames():
+    """Errors with heavier tails than the predicted Laplace (Student-t, 2.2 dof): one temperature
+    (the Laplace fit) cannot hold both levels (68 % over-covered by 8 points, 95 % still short); a
+    factor per region and level fitted on one half of the frames holds nominal on the other half
+    at both."""
+    rng = np.random.default_rng(4)
+    scale = rng.uniform(0.01, 0.5, (3000, 6))
+    err = rng.standard_t(2.2, size=scale.shape) * scale
+    fit, new = slice(0, 1500), slice(1500, None)
+    tau = metrics.fit_temperature(err[fit], scale[fit])
+    one = metrics.laplace_coverage(err[new], tau * scale[new])
+    assert one["t_norm"]["in68"] > 0.73 and one["t_norm"]["in95"] < 0.95, one["t_norm"]
+    temps = metrics.level_temperatures(err[fit], scale[fit])
+    assert temps["t_norm"][0.95] > temps["t_norm"][0.68]
+    per_level = metrics.laplace_coverage(err[new], scale[new], temperatures=temps)
+    for name, v in per_level.items():  # binomial std over 1500 frames: 0.012 at 68 %, 0.006 at 95 %
+        assert abs(v["in68"] - 0.68) < 0.04 and abs(v["in95"] - 0.95) < 0.02, (name, v)
+    with pytest.raises(ValueError, match="N > 0"):
+        metrics.level_temperatures(err[:0], scale[:0])
+
+
 def test_masked_source_blacks_out_the_failed_camera():
     src = data.SyntheticSource(4, 2, (16, 32), seed=0, shuffle=False)
     ok = np.ones(6, bool)
@@ -190,3 +211,21 @@ def test_calibration_table_record_renders_and_rejects_bad_shares(tmp_path):
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         results_doc.make_calibration_table("calib", "C", [dict(rows[0], in95=1.5)], split="test", data="d",
                                            command="c", date="2026-12-16", temperature=1.0)
+
+
+def test_calibration_table_reports_its_per_level_factors():
+    from experiments import calibration_table
+
+    rng = np.random.default_rng(5)
+    scale = rng.uniform(0.01, 0.5, (400, 6))
+    err = rng.standard_t(2.2, size=scale.shape) * scale
+    temps = metrics.level_temperatures(err, scale, calibration_table.LEVELS)
+    rows = calibration_table.coverage_rows(metrics.laplace_coverage(err, scale, calibration_table.LEVELS, temps),
+                                           "per level (val quantiles)")
+    result = {"run": "r", "temperature": 1.3, "val_frames": 400, "scenarios": {"clean": {"rows": rows}},
+              "level_temperatures": {n: {str(p): t for p, t in v.items()} for n, v in temps.items()}}
+    text = calibration_table.markdown(result)
+    assert f"t_norm {temps['t_norm'][0.68]:.2f} / {temps['t_norm'][0.95]:.2f}" in text
+    assert "| per level (val quantiles) | clean | t_norm |" in text
+    record = calibration_table.calibration_record(result, "calib", "test", "d", "c", "2026-12-25")
+    assert any("split conformal" in n for n in record["notes"])
