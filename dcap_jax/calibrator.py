@@ -49,7 +49,7 @@ from flax import struct
 
 from dcap_jax.baselines import hitch
 from dcap_jax.baselines.trailer_vo import TrailerYawCue
-from dcap_jax.models.dcap import DCAP, DCAPConfig, apply_straight_prior, needs_arms
+from dcap_jax.models.dcap import DCAP, DCAPConfig, apply_inference_rules, needs_arms
 from dcap_jax.stt4at import geometry
 
 Cue = TrailerYawCue | hitch.OdometryCue
@@ -127,7 +127,7 @@ def calibrator_step(
         method=DCAP.decode,
     )
     new_state = CalibratorState(window_rear[1:], window_ego[1:], window_valid[1:], new_kin, jnp.ones((), bool))
-    return new_state, apply_straight_prior(cfg, out["pose_enc"], kin, arms)[0]
+    return new_state, apply_inference_rules(cfg, out["pose_enc"], kin, arms)[0]
 
 
 class DynamicCalibrator:

@@ -149,7 +149,7 @@ def predict_step(params: Any, batch: dict, model_cfg: Any) -> dict[str, jax.Arra
     images, ego, valid = model_inputs(batch)
     extra = extra_inputs(batch)
     out = dcap.DCAP(model_cfg).apply(params, images, ego, valid, **extra)
-    pose_enc = dcap.apply_straight_prior(model_cfg, out["pose_enc"], extra.get("kin"), extra.get("arms"))
+    pose_enc = dcap.apply_inference_rules(model_cfg, out["pose_enc"], extra.get("kin"), extra.get("arms"))
     return {"T_pred": geo.encoding_to_pose(pose_enc[:, -1]),
             **({"log_scale": out["log_scale"]} if "log_scale" in out else {})}
 
@@ -397,9 +397,9 @@ def train(
 def _evaluate(state: TrainState, model_cfg, source: BatchSource | None, mesh: Mesh, cfg: TrainConfig) -> dict:
     if source is None:
         return {}
-    # The network's own pose: the straight-road rule (an inference rule) may replace it by the prior's
-    # on every frame (make train's tau since session 14), and "best" must still choose between networks.
-    raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0)
+    # The network's own pose: the inference rules may replace it by the prior's on every frame (make
+    # train's straight-road tau in session 14), and "best" must still choose between networks.
+    raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0, prior_yaw=False)
     pred = predict_source(state.params, raw_cfg, source, mesh, cfg.max_eval_batches)
     return {f"val_{k}": v for k, v in pose_summary(pred["T_pred"], pred["T_gt"]).items()}
 

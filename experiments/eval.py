@@ -48,6 +48,7 @@ def variant_name(model_cfg) -> str:
                                     (model_cfg.kinematic_prior, "kinematic prior"),
                                     (not model_cfg.use_images, "no images"),
                                     (model_cfg.cold_start == "prior", "cold start from the prior"),
+                                    (model_cfg.prior_yaw, "the prior's articulation"),
                                     (model_cfg.straight_prior > 0,
                                      f"the prior's pose within {model_cfg.straight_prior:g} rad of straight")) if on]
     return f"dCAP ({', '.join([f'{cca} CCA', f'{cta} CTA', *extras])})"
@@ -99,7 +100,8 @@ def gate_straight(T_run: np.ndarray, T_straight: np.ndarray, beta: np.ndarray, t
 def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = None, max_batches: int = 0,
                  trailer_types: tuple[str, ...] = (), measured_geometry: bool = False,
                  ensemble: tuple[str, ...] = (), cold_start: str | None = None,
-                 gate_taus: tuple[float, ...] = (), straight_prior: float | None = None) -> dict:
+                 gate_taus: tuple[float, ...] = (), straight_prior: float | None = None,
+                 prior_yaw: bool | None = None) -> dict:
     """Pose metrics of a run's checkpoint and of static calibration on ``split`` of its dataset
     (default ``"test"``: the held-out towns, scored once per reported run; validation is what
     training selects on), on its scenes of ``trailer_types`` only when given.
@@ -123,6 +125,8 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
 
     ``straight_prior`` (rad): score with this ``DCAPConfig.straight_prior`` (the prior's own pose
     near straight) instead of the run's; an inference rule, the parameters are the same.
+    ``prior_yaw``: likewise ``DCAPConfig.prior_yaw`` (the prior's articulation, the network's hitch
+    pitch and roll).
 
     ``cold_start`` (``"network"`` / ``"prior"``): score the checkpoints with this
     ``DCAPConfig.cold_start`` instead of the one they were trained with (an inference-time rule:
@@ -142,6 +146,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
 
     def with_rule(m):
         m = m if cold_start is None else dataclasses.replace(m, cold_start=cold_start)
+        m = m if prior_yaw is None else dataclasses.replace(m, prior_yaw=prior_yaw)
         return m if straight_prior is None else dataclasses.replace(m, straight_prior=straight_prior)
 
     model_cfg = with_rule(model_cfg)
@@ -197,9 +202,9 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
                                   cfg.data.train_split, () if measured_geometry else known, beta)
         errors[runner.KINEMATICS_LEAD_IN] = metrics.pose_errors(T_lead, pred["T_gt"])
     errors[variant_name(model_cfg)] = metrics.pose_errors(pred["T_pred"], pred["T_gt"])
-    if model_cfg.straight_prior > 0 and not ensemble:
-        # What the network itself says, beside the rule that may replace it by the prior's pose.
-        raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0)
+    if (model_cfg.straight_prior > 0 or model_cfg.prior_yaw) and not ensemble:
+        # What the network itself says, beside the rules that replace (part of) it by the prior's.
+        raw_cfg = dataclasses.replace(model_cfg, straight_prior=0.0, prior_yaw=False)
         raw = tr.predict_source(params, raw_cfg, source, mesh, max_batches)
         errors[f"{variant_name(raw_cfg)}, the network's pose everywhere"] = metrics.pose_errors(raw["T_pred"],
                                                                                                 raw["T_gt"])
@@ -231,6 +236,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
         "gate_taus": list(gate_taus),
         "cold_start": model_cfg.cold_start,
         "straight_prior": model_cfg.straight_prior,
+        "prior_yaw": model_cfg.prior_yaw,
         "num_frames": int(len(pred["T_gt"])),
         "rows": rows,
         "by_maneuver": by_maneuver,
@@ -244,6 +250,7 @@ def evaluate_run(run_dir: str, step: int | str = "latest", split: str | None = N
     tag = ("".join(f"_{t}" for t in trailer_types) + ("_measured" if measured_geometry else "")
            + (f"_ens{len(members)}" if ensemble else "") + (f"_cold-{cold_start}" if cold_start else "")
            + (f"_straight{straight_prior:g}".replace(".", "p") if straight_prior is not None else "")
+           + (f"_prioryaw{int(prior_yaw)}" if prior_yaw is not None else "")
            + ("_gate" + "-".join(f"{t:g}".replace(".", "p") for t in gate_taus) if gate_taus else ""))
     out = Path(run_dir) / f"eval_{split}_{step}{tag}"
     write_json_atomic(out.with_suffix(".json"), result)
@@ -271,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--straight-prior", type=float, default=None,
                         help="score with this inference rule instead of the run's (model.straight_prior, rad): "
                              "the prior's own pose within it of straight")
+    parser.add_argument("--prior-yaw", choices=("on", "off"), default=None,
+                        help="score with this inference rule instead of the run's (model.prior_yaw): the "
+                             "prior's articulation with the network's hitch pitch and roll")
     parser.add_argument("--gate-straight", default="",
                         help="comma-separated radians, on a trailer_vo run: a row per value taking another "
                              "pose where the trailer cameras put the trailer within it of straight: the "
@@ -293,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         parser.error(f"--gate-straight takes comma-separated radians, got {args.gate_straight!r}")
     result = evaluate_run(args.run, step, args.split, args.max_batches, types, args.measured_geometry, members,
-                          args.cold_start, taus, args.straight_prior)
+                          args.cold_start, taus, args.straight_prior,
+                          None if args.prior_yaw is None else args.prior_yaw == "on")
     held_out = " (held-out test towns)" if result["split"] == "test" else ""
     print(f"\n{args.run} step {result['step']}, split '{result['split']}'{held_out} ({result['num_frames']} frames)\n")
     print(result["table"])

@@ -80,11 +80,15 @@ class DCAPConfig:
     cold_start: str = "network"
     # Inference rule, rad (0: off): where the kinematic prior puts the trailer within this of
     # straight (|kin[:, 0]| < straight_prior), the pose is the prior's own, the network's
-    # elsewhere (dcap.apply_straight_prior). Applied by prediction and the streaming calibrator, not
+    # elsewhere (dcap.apply_inference_rules). Applied by prediction and the streaming calibrator, not
     # by the training loss, so a run trains the same with it on or off. On unseen towns the image
     # network's corrections on straight road cost more than they give (docs/results.md,
     # pose_cuegate_val).
     straight_prior: float = 0.0
+    # Inference rule (dcap.apply_inference_rules): the pose takes the kinematic prior's articulation
+    # and keeps the network's hitch pitch and roll, which odometry cannot see. On unseen towns the
+    # image network's yaw corrections cost, its pitch helps (docs/results.md, session 15).
+    prior_yaw: bool = False
 
     @property
     def token_dim(self) -> int:
@@ -127,6 +131,8 @@ class DCAPConfig:
             raise ValueError(f"straight_prior must be >= 0 radians, got {self.straight_prior!r}")
         if self.straight_prior > 0 and not self.kinematic_prior:
             raise ValueError("straight_prior > 0 takes the kinematic prior's pose: it needs kinematic_prior=True")
+        if self.prior_yaw and not self.kinematic_prior:
+            raise ValueError("prior_yaw takes the kinematic prior's articulation: it needs kinematic_prior=True")
 
 
 ENCODER_PRESETS: dict[str, dict] = {

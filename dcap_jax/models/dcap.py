@@ -47,9 +47,10 @@ from dcap_jax.models.cta import CameraTemporalAttention
 from dcap_jax.models.encoder import Encoder
 from dcap_jax.models.head import hitch_pose
 from dcap_jax.models.refine import PoseRefiner
+from dcap_jax.stt4at import geometry
 
 __all__ = ["DCAP", "DCAPConfig", "get_config", "validate_inputs", "trainable_mask", "param_counts", "example_inputs",
-           "example_hitch_inputs", "needs_arms", "apply_straight_prior"]
+           "example_hitch_inputs", "needs_arms", "apply_inference_rules", "with_prior_yaw"]
 
 
 class DCAP(nn.Module):
@@ -259,11 +260,18 @@ def validate_inputs(
         raise ValueError("camera_mask has a sample with no camera at all")
 
 
-def apply_straight_prior(cfg: DCAPConfig, pose_enc: jax.Array, kin: jax.Array | None,
-                         arms: jax.Array | None) -> jax.Array:
-    """The inference rule ``cfg.straight_prior``: ``pose_enc (B, I, 7)`` with every iteration's pose
-    replaced by the kinematic prior's own (yaw ``-kin[:, 0]`` through the lever arms ``arms (B, 2, 4,
-    4)``, as the prior starts) on the samples whose ``|kin[:, 0]|`` is below it; unchanged when off."""
+def apply_inference_rules(cfg: DCAPConfig, pose_enc: jax.Array, kin: jax.Array | None,
+                          arms: jax.Array | None) -> jax.Array:
+    """The inference rules, ``pose_enc (B, I, 7)`` -> ``(B, I, 7)``, unchanged when both are off:
+
+    * ``cfg.prior_yaw``: every iteration's pose keeps the network's hitch pitch and roll and takes
+      the kinematic prior's articulation (yaw ``-kin[:, 0]``) through the lever arms ``arms (B, 2,
+      4, 4)``, its translation following from that rotation (:func:`hitch_pose`);
+    * ``cfg.straight_prior``: then, on the samples whose ``|kin[:, 0]|`` is below it, the prior's
+      own pose (that yaw, no pitch or roll).
+    """
+    if cfg.prior_yaw:
+        pose_enc = with_prior_yaw(pose_enc, kin, arms)
     if cfg.straight_prior <= 0:
         return pose_enc
     beta = kin[:, 0].astype(jnp.float32)
@@ -271,6 +279,22 @@ def apply_straight_prior(cfg: DCAPConfig, pose_enc: jax.Array, kin: jax.Array | 
     prior = hitch_pose(jnp.stack([zero, zero, -beta], -1), arms.astype(jnp.float32))  # (B, 7)
     near = jnp.abs(beta) < cfg.straight_prior
     return jnp.where(near[:, None, None], prior[:, None].astype(pose_enc.dtype), pose_enc)
+
+
+def with_prior_yaw(pose_enc: jax.Array, kin: jax.Array, arms: jax.Array) -> jax.Array:
+    """``pose_enc (B, I, 7)`` with its hitch rotation's yaw replaced by the prior's ``-kin[:, 0]``:
+    the hitch rotation ``R_front_kingpin^T R R_kingpin_rear^T`` of each pose, split into roll,
+    pitch and yaw (``Rz Ry Rx``, :func:`geometry.mat_to_rpy`), put back together through the lever
+    arms ``arms (B, 2, 4, 4)`` with the prior's yaw. A free 7-D head's translation is discarded."""
+    arms = arms.astype(jnp.float32)
+    q_front = geometry.mat_to_quat(arms[:, 0, :3, :3])[:, None]  # (B, 1, 4)
+    q_rear = geometry.mat_to_quat(arms[:, 1, :3, :3])[:, None]
+    q = pose_enc[..., 3:7].astype(jnp.float32)
+    q_hitch = geometry.quat_mul(geometry.quat_mul(geometry.quat_conj(q_front), q), geometry.quat_conj(q_rear))
+    rpy = geometry.mat_to_rpy(geometry.quat_to_mat(q_hitch))  # (B, I, 3)
+    rpy = rpy.at[..., 2].set(jnp.broadcast_to(-kin[:, :1].astype(jnp.float32), rpy.shape[:-1]))
+    out = hitch_pose(rpy, jnp.broadcast_to(arms[:, None], rpy.shape[:-1] + arms.shape[1:]))
+    return out.astype(pose_enc.dtype)
 
 
 def trainable_mask(params, cfg: DCAPConfig):

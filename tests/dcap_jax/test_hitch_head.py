@@ -277,13 +277,13 @@ def test_prediction_applies_the_straight_prior_rule(hitch_model):
 
 
 def test_straight_prior_rule_takes_the_prior_near_straight_only():
-    from dcap_jax.models.dcap import apply_straight_prior
+    from dcap_jax.models.dcap import apply_inference_rules
 
     cfg = get_config("tiny", pose_head="hitch", kinematic_prior=True, straight_prior=0.05)
     arms = jnp.broadcast_to(hitch.lever_arms(_geom()), (3, 2, 4, 4))
     kin = jnp.array([[0.01, 1.0], [-0.04, 0.5], [0.3, 0.1]], jnp.float32)
     net = jax.random.normal(jax.random.key(0), (3, 2, 7))
-    out = apply_straight_prior(cfg, net, kin, arms)
+    out = apply_inference_rules(cfg, net, kin, arms)
     prior = hitch_pose(jnp.stack([jnp.zeros(3), jnp.zeros(3), -kin[:, 0]], -1), arms)
     for i in (0, 1):  # every refinement iteration of a near-straight sample
         np.testing.assert_array_equal(out[i], np.broadcast_to(prior[i], (2, 7)))
@@ -292,9 +292,30 @@ def test_straight_prior_rule_takes_the_prior_near_straight_only():
     T0 = geo.encoding_to_pose(hitch_pose(jnp.zeros((1, 3)), arms[:1])[0])
     np.testing.assert_allclose(T0, hitch.front_rear_from_articulation(jnp.zeros(()), _geom()), atol=1e-5)
     off = dataclasses.replace(cfg, straight_prior=0.0)
-    np.testing.assert_array_equal(apply_straight_prior(off, net, kin, arms), net)
+    np.testing.assert_array_equal(apply_inference_rules(off, net, kin, arms), net)
     with pytest.raises(ValueError, match="straight_prior must be >= 0"):
         get_config("tiny", kinematic_prior=True, straight_prior=-0.1).validate()
     with pytest.raises(ValueError, match="needs kinematic_prior=True"):
         get_config("tiny", straight_prior=0.1).validate()
 
+
+
+def test_prior_yaw_rule_keeps_the_networks_pitch_and_roll():
+    from dcap_jax.models.dcap import apply_inference_rules
+
+    cfg = get_config("tiny", pose_head="hitch", kinematic_prior=True, prior_yaw=True)
+    arms = jnp.broadcast_to(hitch.lever_arms(_geom()), (2, 2, 4, 4))
+    rpy = jnp.array([[[0.01, 0.03, 0.4], [-0.02, 0.01, -0.2]], [[0.0, -0.04, 0.1], [0.005, 0.02, 0.6]]], jnp.float32)
+    net = hitch_pose(rpy, jnp.broadcast_to(arms[:, None], (2, 2, 2, 4, 4)))  # (B, I, 7)
+    kin = jnp.array([[0.25, 1.0], [-0.1, 0.5]], jnp.float32)
+    out = apply_inference_rules(cfg, net, kin, arms)
+    want = hitch_pose(rpy.at[..., 2].set(-kin[:, :1]), jnp.broadcast_to(arms[:, None], (2, 2, 2, 4, 4)))
+    for b in range(2):
+        for i in range(2):
+            np.testing.assert_allclose(geo.encoding_to_pose(out[b, i]), geo.encoding_to_pose(want[b, i]), atol=1e-5)
+    # With the network's own yaw equal to the prior's, nothing changes.
+    same = hitch_pose(rpy.at[..., 2].set(-kin[:, :1]), jnp.broadcast_to(arms[:, None], (2, 2, 2, 4, 4)))
+    np.testing.assert_allclose(geo.encoding_to_pose(apply_inference_rules(cfg, same, kin, arms)),
+                               geo.encoding_to_pose(same), atol=1e-5)
+    with pytest.raises(ValueError, match="prior_yaw .* needs kinematic_prior=True"):
+        get_config("tiny", prior_yaw=True).validate()
