@@ -45,11 +45,14 @@ docstring says what each of its choices is and how it was chosen) with these cha
   the image network's corrections do not pay (they help on the default val and with Town01 held
   out, 0.049 -> 0.033 / 0.031 m, and cost twice that with Town02 held out, 0.049 -> 0.102). The
   network is still trained and evaluated: the row "..., the network's pose everywhere" is its
-  own pose (``experiments.eval`` prints it beside the rule's).
+  own pose (``experiments.eval`` prints it beside the rule's). Session 15 tried the other half,
+  ``model.prior_yaw`` (the prior's articulation with the network's hitch pitch and roll; rule
+  first, runs/leadin/RULE_prior_yaw.md, ``pose_val_prior_yaw``): val translation 0.0489 -> 0.0463
+  m, RRA 0.0038 -> 0.0044 rad: not adopted.
 
-Expected on the 2-core CPU (a fresh clone of 2d25af8, 2026-12-25, nothing else heavy running: 12 min 52 s in
-all with the venv build; data/default_colours 5.2 min, 1,728 training steps and the two
-evaluations 4.9 min), next to static calibration and the lead-in kinematics
+Expected on the 2-core CPU (a fresh clone of 6550ea8, 2026-12-25, nothing else heavy running: 7 min 28 s in
+all with the venv build; data/default_colours 4.0 min, 1,728 training steps and the two
+evaluations 2.5 min), next to static calibration and the lead-in kinematics
 alone (the row the prior is, without the network):
 
     split 'val' (312 frames)
