@@ -71,6 +71,11 @@ sees is the articulation through ``v sin(beta) / L2`` (0.08 rad of increment per
 articulation over a 0.1-s frame at 10 m/s behind a 12-m trailer): with no GNSS at all it pins the
 articulation, which odometry alone can only carry from a guessed start.
 
+dCAP's pose enters as six components along the vehicles' axes (:data:`DCAP_COMPONENTS`: the
+residual below rotated out of the cameras' axes); ``FusionNoise.dcap_use`` may leave some out on
+frames where a GNSS unit reports (e.g. its articulation, which odometry and GNSS pin better on
+unseen towns, keeping its height, pitch and roll, which planar GNSS cannot see).
+
 dCAP pose measurement convention (:func:`pose_residual`, also that of the output covariance
 ``cov_front_rear``): the 6-vector ``[t_meas - t_model (3), log(R_model^T R_meas) (3)]``:
 translation in CAM_FRONT axes (OpenCV, m), rotation as the rotation vector of the measured pose
@@ -140,8 +145,9 @@ class FusionNoise:
     trailer_yaw: float = 0.001
     # Body roll in curves (m of each antenna's sideways shift per m/s^2 of the tractor's lateral
     # acceleration, wheel speed times gyro; negative: a left turn rolls the body, and the antenna
-    # on its roof, to the right): tune_from_split fits them on the training split's poses. 0: the
-    # planar model, which on data/default_arc's val curves misplaces both antennas by 5-8 cm.
+    # on its roof, to the right): tune_from_split(body_roll=True) fits them on the training split's
+    # poses. 0: the planar model (the default: on data/default_arc's val curves it misplaces both
+    # antennas by 5-8 cm, yet the filter was 3 % better with it than with the fitted gains).
     gnss_roll_tractor: float = 0.0
     gnss_roll_trailer: float = 0.0
     # Gates: chi-square 99.9 % quantiles of 3 (each GNSS unit) and 6 (dCAP) degrees of freedom.
