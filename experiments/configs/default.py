@@ -81,13 +81,13 @@ from experiments.configs import zero_start
 # The default preset with every training scene's colours drawn afresh, its textures kept; val and
 # test are the bytes of data/default (articulated_sim.dataset --randomize-appearance --keep-textures).
 DATA_ROOT = "data/default_colours"
-# rad: the prior's own pose within this articulation of straight; this large, everywhere (session 14).
-STRAIGHT_PRIOR = 1000.0
 GENERATE_ARGS = ("--randomize-appearance", "--keep-textures")
 
 
 def get_config():
     cfg = zero_start.get_config()
-    return dataclasses.replace(cfg, name="default", model={**cfg.model, "straight_prior": STRAIGHT_PRIOR},
+    # The prior's articulation with the network's hitch pitch and roll (session 15), twice
+    # zero_start's 6 epochs.
+    return dataclasses.replace(cfg, name="default", model={**cfg.model, "prior_yaw": True}, num_epochs=12,
                                data=dataclasses.replace(cfg.data, kinematic_start="lead_in", root=DATA_ROOT,
                                                         generate_args=GENERATE_ARGS))

@@ -283,8 +283,9 @@ def test_experiment_configs_load_and_describe_themselves(name):
     # prior from zero keep it.
     assert cfg.data.kinematic_start == {"default": "lead_in", "gpu_lead_in": "lead_in",
                                         "gpu_trailer_vo": "trailer_vo"}.get(name, "zero")
-    # Only make train's default takes the prior's own pose (an inference rule; since session 14 everywhere).
-    assert model_cfg.straight_prior == (1000.0 if name == "default" else 0.0)
+    # Only make train's default takes the prior's articulation (an inference rule, session 15); none
+    # takes the prior's whole pose near straight any more.
+    assert model_cfg.prior_yaw == (name == "default") and model_cfg.straight_prior == 0.0
 
 
 def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_path):
@@ -325,8 +326,9 @@ def test_hitch_prior_run_with_augmentation_trains_and_streams(export_root, tmp_p
 
 
 def test_per_epoch_validation_scores_the_network_not_the_rule(monkeypatch):
-    """The straight-road rule may replace every pose by the prior's (make train's tau since session
-    14); the per-epoch validation, which picks the "best" checkpoint, must score the network's own."""
+    """The inference rules may replace every pose, or its yaw, by the prior's (make train's since
+    session 14); the per-epoch validation, which picks the "best" checkpoint, must score the
+    network's own."""
     import dataclasses
     import types
 
@@ -335,11 +337,11 @@ def test_per_epoch_validation_scores_the_network_not_the_rule(monkeypatch):
     seen = []
 
     def predict(params, model_cfg, source, mesh, max_batches=0):
-        seen.append(model_cfg.straight_prior)
+        seen.append((model_cfg.straight_prior, model_cfg.prior_yaw))
         T = np.tile(np.eye(4), (3, 1, 1))
         return {"T_pred": T, "T_gt": T}
 
     monkeypatch.setattr(tr, "predict_source", predict)
-    model_cfg = dataclasses.replace(DCAPConfig(), straight_prior=1000.0)
+    model_cfg = dataclasses.replace(DCAPConfig(), straight_prior=1000.0, prior_yaw=True)
     out = tr._evaluate(types.SimpleNamespace(params=None), model_cfg, object(), None, configs.TrainConfig())
-    assert seen == [0.0] and out["val_dT"] == 0.0 and out["val_n"] == 3
+    assert seen == [(0.0, False)] and out["val_dT"] == 0.0 and out["val_n"] == 3
