@@ -1,7 +1,8 @@
 """Default run of `make train`: tiny dCAP with the hitch head and the kinematic prior integrated over
-the odometry since the truck set off (the CAN bus lead-in), augmented, on the `default` benchmark
-(84 scenes, 2,016 frames, held-out-town test split); its output is the prior's own pose on every
-frame (the straight-road rule at tau 1000, chosen on val), the network's printed beside it.
+the odometry since the truck set off (the CAN bus lead-in), augmented, 12 epochs, on the `default`
+benchmark (84 scenes, 2,016 frames, held-out-town test split); its output is the prior's
+articulation with the network's hitch pitch and roll (``model.prior_yaw``, chosen on val), the
+network's own pose printed beside it.
 
 Run:
     make train
@@ -34,44 +35,42 @@ docstring says what each of its choices is and how it was chosen) with these cha
   gain is not established. Repainting the textures too
   (plain surfaces in training) lost, mostly in the U-turns: the textures carry what the network
   sees motion by.
-* ``model.straight_prior=1000`` (sessions 11 and 14): an inference rule (prediction and the
-  streaming calibrator; the training loss is unchanged, so the network trains exactly as before).
-  Where the prior puts the trailer within tau rad of straight, the pose is the prior's own, the
-  network's elsewhere. Session 11 chose tau 0.05 with the trailer cameras' prior
-  (``pose_cuegate_val``); for the lead-in prior session 14 chose again on the three val splits by
-  a rule written before the sweep (runs/leadin/RULE_tau.md, ``pose_val_lead_in_tau``): tau 0
-  0.0563 m on average, 0.05 0.0554, 0.1 0.0567, 0.2 0.0568, **1000 (the prior's pose everywhere)
-  0.0489**. So make train's pose is its prior's on every frame: on the three val splits together
-  the image network's corrections do not pay (they help on the default val and with Town01 held
-  out, 0.049 -> 0.033 / 0.031 m, and cost twice that with Town02 held out, 0.049 -> 0.102). The
-  network is still trained and evaluated: the row "..., the network's pose everywhere" is its
-  own pose (``experiments.eval`` prints it beside the rule's). Session 15 tried the other half,
-  ``model.prior_yaw`` (the prior's articulation with the network's hitch pitch and roll; rule
-  first, runs/leadin/RULE_prior_yaw.md, ``pose_val_prior_yaw``): val translation 0.0489 -> 0.0463
-  m, RRA 0.0038 -> 0.0044 rad: not adopted.
+* ``model.prior_yaw=True`` and ``num_epochs=12`` (session 15), where sessions 11-14 had the
+  straight-road rule ``model.straight_prior`` (the prior's whole pose within tau rad of straight;
+  session 14 chose tau 1000, the prior's pose everywhere, on the three val splits: 0.0489 m on
+  average, ``pose_val_lead_in_tau``). ``prior_yaw`` is an inference rule (prediction and the
+  streaming calibrator; the loss is unchanged): the pose takes the prior's articulation and keeps
+  the network's hitch pitch and roll, which odometry cannot see (``dcap.with_prior_yaw``). At 6
+  epochs it lost on its own rule (translation 0.0463 m, RRA up 0.0038 -> 0.0044,
+  ``pose_val_prior_yaw``); make train had 7 of its 15 minutes to spare, and at 12 epochs, chosen
+  on the three val splits by a rule written before the runs (runs/leadin/RULE_epochs.md,
+  ``pose_val_epochs12``), it is at 0.0433 m on average (-11 %), RRA 0.00379 against 0.00378 (a
+  tie, inside the rule's bound). The network's own pose at 12 epochs: 0.0528 m on average
+  (Town02 held out 0.089).
 
-Expected on the 2-core CPU (a fresh clone of 6550ea8, 2026-12-25, nothing else heavy running: 7 min 28 s in
-all with the venv build; data/default_colours 4.0 min, 1,728 training steps and the two
-evaluations 2.5 min), next to static calibration and the lead-in kinematics
-alone (the row the prior is, without the network):
+Expected on the 2-core CPU (a fresh clone of e2ea39f, 2026-12-25, nothing else heavy running: 12 min 4 s in
+all with the venv build; data/default_colours 4.7 min, 3,456 training steps and the two
+evaluations 6.0 min), next to static calibration and the lead-in kinematics alone (the prior,
+without the network):
 
     split 'val' (312 frames)
     | Method | ΔT (m) | Δx (m) | Δy (m) | Δz (m) | RRA (rad) |
     | Static Calibration | 1.259 | 1.207 | 0.044 | 0.321 | 0.103 |
     | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.049 | 0.038 | 0.019 | 0.014 | 0.004 |
-    | dCAP (..., the prior's pose within 1000 rad of straight) | 0.049 | 0.038 | 0.019 | 0.014 | 0.004 |
-    | dCAP (...), the network's pose everywhere | 0.036 | 0.031 | 0.008 | 0.008 | 0.004 |
+    | dCAP (..., the prior's articulation) | 0.045 | 0.039 | 0.006 | 0.014 | 0.004 |
+    | dCAP (...), the network's pose everywhere | 0.038 | 0.034 | 0.006 | 0.010 | 0.004 |
     split 'test' (552 frames, Town04 and Town06, never seen in training)
     | Static Calibration | 1.475 | 1.424 | 0.043 | 0.339 | 0.106 |
     | Hitch kinematics over the lead-in (odometry, no GNSS) | 0.044 | 0.030 | 0.021 | 0.006 | 0.003 |
-    | dCAP (..., the prior's pose within 1000 rad of straight) | 0.044 | 0.030 | 0.021 | 0.006 | 0.003 |
-    | dCAP (...), the network's pose everywhere | 0.083 | 0.074 | 0.018 | 0.007 | 0.009 |
+    | dCAP (..., the prior's articulation) | 0.040 | 0.035 | 0.011 | 0.006 | 0.005 |
+    | dCAP (...), the network's pose everywhere | 0.044 | 0.039 | 0.011 | 0.005 | 0.005 |
 
-On test make train is 34x better than static in ΔT and RRA (the vision issue asks 10x and the
-paper's 0.45 m / 0.04 rad), through its prior: the network's own pose on the unseen towns is
-worse than the prior it corrects (docs/results.md ``make_train_s14_test``, per maneuver). With
-tau 0.05 (scored once before the re-choice) test was 0.048 m / 0.004 rad; with the trailer
-cameras' prior (session 13's default) 0.166 m / 0.013 rad.
+On test make train is 37x better than static in ΔT and 20x in RRA (the vision issue asks 10x and
+the paper's 0.45 m / 0.04 rad): 9 % better in translation than its prior alone, through the hitch's
+pitch the images see (Δy 0.021 -> 0.011 m), and worse in rotation (0.0031 -> 0.0052 rad: the
+network's pitch and roll add rotation error on the unseen towns). docs/results.md
+``make_train_s15_test``, per maneuver. Session 14's output (the prior's pose everywhere) was 0.044
+m / 0.003 rad; with the trailer cameras' prior (session 13) 0.166 m / 0.013 rad.
 """
 
 import dataclasses
