@@ -12,9 +12,15 @@ articulation differs: the hitch kinematics over the odometry since the rollout's
 (``data.kinematic_start="lead_in"``, ``runner.lead_in_articulation``; gpu_trailer_vo starts it
 from the trailer cameras, gpu_pretrained from zero).
 
-Expected: what the device measured is in docs/results.md (``pose_gpu_lead_in``) and
-docs/benchmarks.md with the card and the date; the CPU recipe of the same prior (make train) prints
-val 0.033 m / 0.003 rad and test 0.048 m / 0.004 rad.
+Expected (one NVIDIA H200 through the device tool, 2026-12-25, session 15: data/default_dense
+generated on the device in 214 s, training 3,456 steps over two calls, each evaluation about 85 s;
+docs/benchmarks.md), the network's own pose at the last step:
+
+    split 'val' (312 frames): Static Calibration 1.261 m / 0.103 rad, dCAP 0.038 m / 0.0031 rad
+    split 'test' (552 frames): Static Calibration 1.476 m / 0.106 rad, dCAP 0.041 m / 0.0030 rad
+
+against the lead-in kinematics alone at 0.051 / 0.044 m (docs/results.md, ``pose_gpu_lead_in_test``;
+session 14's run of the same config, val only: 0.036 m at its best step, 0.040 at the last).
 """
 
 import dataclasses
