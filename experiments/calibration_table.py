@@ -72,11 +72,15 @@ def coverage_rows(cov: dict, label: str) -> list[dict]:
              "mean_scale": v["mean_scale"]} for name, v in cov.items()]
 
 
+def level_text(result: dict, norms_only: bool = False) -> str:
+    """The per-level factors of a result, ``"t_norm 1.14 / 1.71; ..."`` (every region, or the norms)."""
+    return "; ".join(f"{name} {' / '.join(f'{t:.2f}' for t in taus.values())}"
+                     for name, taus in result["level_temperatures"].items() if not norms_only or name.endswith("norm"))
+
+
 def markdown(result: dict) -> str:
-    per_level = "; ".join(f"{name} {' / '.join(f'{t:.2f}' for t in taus.values())}"
-                          for name, taus in result["level_temperatures"].items() if name.endswith("norm"))
     lines = [f"Temperature (val, {result['val_frames']} frames): {result['temperature']:.3f}; per level "
-             f"(68 % / 95 %, val quantiles): {per_level}", "",
+             f"(68 % / 95 %, val quantiles): {level_text(result, norms_only=True)}", "",
              "| Scales | Scenario | Component | inside 68 % | inside 95 % | mean scale |",
              "|---|---|---|---:|---:|---:|"]
     for scen, entry in result["scenarios"].items():
@@ -99,8 +103,7 @@ def calibration_record(result: dict, table_id: str, split: str, data: str, comma
                "the ball holding p of the predicted 3-D distribution (Monte Carlo radius).",
                "Per level (val quantiles): each region's radius grown by the factor that holds its level of "
                "the val frames (metrics.level_temperatures, split conformal), per component and norm: "
-               + "; ".join(f"{name} {' / '.join(f'{t:.2f}' for t in taus.values())}"
-                           for name, taus in result["level_temperatures"].items()) + ".",
+               + level_text(result) + ".",
                "Camera scenarios: the failed camera (camera-health check) masked out of dCAP's input."])
 
 

@@ -89,8 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         nz = noise[(c["error"] == "gm", c["frame_fit"])].replace(trailer_yaw=vo[1].meas_std,
                                                                  huber_trailer_yaw=c["huber"],
                                                                  huber_dcap=c["huber_dcap"])
-        if c["components"] != "all":
-            nz = nz.replace(dcap_use=fusion.dcap_components(tuple(c["components"].split(","))))
+        nz = fusion_table.with_dcap_components(nz, c["components"])
         pred, valid, diag = fusion_table.run_rows(sp, T_static, nz, dcap, cam_ok, c["inflation"], vo, c["skip"],
                                                   frame_scale if c["frame_fit"] else None, c["vo_scale"], shrink)
         summ = fusion_table.score(pred, valid, gt)

@@ -238,6 +238,12 @@ def dcap_error_noise(train: runner.Split, T_dcap: np.ndarray, cov_dcap: np.ndarr
     return fusion.tune_dcap_error(train, T_dcap, cov_dcap, noise)
 
 
+def with_dcap_components(noise: fusion.FusionNoise, spec: str) -> fusion.FusionNoise:
+    """``noise`` taking the components of ``spec`` (``--dcap-components``: ``"all"`` or a comma list of
+    :data:`fusion.DCAP_COMPONENTS`) of dCAP's pose (:func:`fusion.dcap_components`)."""
+    return noise if spec == "all" else noise.replace(dcap_use=fusion.dcap_components(tuple(spec.split(","))))
+
+
 def lead_in_starts(train: runner.Split, shrink: float) -> dict[str, float]:
     """``{scene: rad}``: each training clip's articulation at frame 0 from its CAN bus lead-in
     (:func:`runner.lead_in_kinematics`), what :func:`fusion.tune_from_split` fits ``beta_std`` on."""
@@ -484,8 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     starts = lead_in_starts(train, shrink) if args.lead_in else None
     noise = fusion.tune_from_split(train, lead_in_starts=starts, body_roll=args.body_roll).replace(
         huber_trailer_yaw=args.huber_trailer_yaw, huber_dcap=args.huber_dcap)
-    if args.dcap_components != "all":
-        noise = noise.replace(dcap_use=fusion.dcap_components(tuple(args.dcap_components.split(","))))
+    noise = with_dcap_components(noise, args.dcap_components)
     frame_scale = None
     if args.dcap_frame_fit:
         T_tr, cov_tr = load_dcap(args.dcap_frame_fit, train)
